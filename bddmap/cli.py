@@ -1,0 +1,75 @@
+"""The ``bddmap`` command line: parses arguments and delegates to the library.
+
+Each subcommand is a short module in ``bddmap/commands/`` with ``HELP`` (one
+line), ``add_arguments(parser)`` and ``run(args) -> int``.  Exit codes: 0 ok,
+1 an input error or a rejected clip (one line on stderr naming the file and the
+problem), 2 a usage error (argparse).  ``--debug`` shows tracebacks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from . import __version__
+from .errors import BddmapError
+
+#: (subcommand, module under bddmap.commands), in the order ``--help`` lists them.
+COMMANDS = [
+    ("synth", "synth"),
+    ("trajectory", "trajectory"),
+    ("calibrate", "calibrate"),
+    ("build-pixelmap", "build_pixelmap"),
+    ("review", "review"),
+    ("export", "export"),
+    ("import-labelme", "import_labelme"),
+    ("build-dataset", "build_dataset"),
+    ("train", "train"),
+    ("benchmark", "benchmark"),
+]
+
+
+def _available():
+    for name, mod in COMMANDS:
+        try:
+            yield name, importlib.import_module(f"bddmap.commands.{mod}")
+        except ModuleNotFoundError as e:
+            if e.name != f"bddmap.commands.{mod}":
+                raise
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bddmap",
+        description="BEV road-map datasets from dashcam clips, and the NeMO map-growing model.",
+    )
+    parser.add_argument("--version", action="version", version=f"bddmap {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, module in _available():
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors")
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    debug = getattr(args, "debug", False)
+    try:
+        return int(args._run(args) or 0)
+    except BddmapError as e:
+        if debug:
+            raise
+        print(f"bddmap {args.command}: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"bddmap {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

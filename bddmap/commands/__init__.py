@@ -1,0 +1,1 @@
+"""One module per ``bddmap`` subcommand: argument parsing only, then one library call."""

@@ -1,0 +1,127 @@
+"""Atomic file output and careful JSON input.
+
+Every output of bddmap is written to a temporary file in the destination folder
+and moved into place with ``os.replace``, so a reader (or a crash) never sees a
+half-written file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from .errors import InputError
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on success move it onto ``path``.
+
+    The temporary name keeps the extension (``suffix``, default the target's) so
+    writers that choose the format by extension (OpenCV, PyAV) work.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    suffix = path.suffix if suffix is None else suffix
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{suffix}", dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp_path.unlink()
+        raise
+
+
+def _json_default(o: Any):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _check_finite(obj: Any, where: str = "$") -> None:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        raise ValueError(f"non-finite number at {where}")
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _check_finite(v, f"{where}.{k}")
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            _check_finite(v, f"{where}[{i}]")
+
+
+def dumps_json(obj: Any, indent: int | None = 1) -> str:
+    # Round-trip through the encoder first so numpy values become plain numbers.
+    text = json.dumps(obj, default=_json_default, indent=indent, allow_nan=False)
+    return text + "\n"
+
+
+def write_json(path: str | os.PathLike, obj: Any, indent: int | None = 1) -> Path:
+    """Write ``obj`` as JSON atomically.  NaN/inf are refused (JSON has none)."""
+    text = dumps_json(obj, indent=indent)
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
+def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
+
+
+def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
+    """Read JSON with one clear error for a missing, empty or malformed file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{what} not found", path) from None
+    except IsADirectoryError:
+        raise InputError(f"{what} expected, found a folder", path) from None
+    except UnicodeDecodeError:
+        raise InputError(f"{what} is not UTF-8 text", path) from None
+    except OSError as e:
+        raise InputError(f"cannot read {what}: {e.strerror}", path) from None
+    if not text.strip():
+        raise InputError(f"{what} is empty", path)
+    try:
+        return json.loads(text, parse_constant=_reject_constant)
+    except ValueError as e:
+        raise InputError(f"malformed {what}: {e}", path) from None
+
+
+def _reject_constant(name: str):
+    raise ValueError(f"{name} is not allowed")
+
+
+def write_image(path: str | os.PathLike, image: np.ndarray) -> Path:
+    """Write a PNG (8-bit BGR/gray or 16-bit gray) atomically with OpenCV."""
+    import cv2
+
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), image):
+            raise OSError(f"OpenCV could not write {path}")
+    return Path(path)
+
+
+def read_image(path: str | os.PathLike, unchanged: bool = False) -> np.ndarray:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED if unchanged else cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError("cannot read image (missing or corrupt)", path)
+    return img

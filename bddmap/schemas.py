@@ -1,0 +1,60 @@
+"""JSON Schemas (draft 2020-12) of every file bddmap reads or writes.
+
+The schemas live in ``data_spec/schemas/`` (``bddmap/schemas`` links there so
+they ship with the package).  ``validate(kind, obj, path)`` raises an
+``InputError`` naming the file and the JSON path of the first problem.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+
+import jsonschema
+
+from .errors import InputError
+
+SCHEMA_DIR = Path(__file__).resolve().parent / "schemas"
+
+KINDS = (
+    "bdd_info",
+    "clip",
+    "trajectory",
+    "calibration",
+    "pixelmap",
+    "annotation",
+    "lanes",
+    "synth_truth_poses",
+    "synth_truth_camera",
+)
+
+
+@functools.lru_cache(maxsize=None)
+def schema(kind: str) -> dict:
+    path = SCHEMA_DIR / f"{kind}.schema.json"
+    return json.loads(path.read_text())
+
+
+@functools.lru_cache(maxsize=None)
+def _validator(kind: str):
+    s = schema(kind)
+    cls = jsonschema.validators.validator_for(s)
+    cls.check_schema(s)
+    return cls(s, format_checker=cls.FORMAT_CHECKER)
+
+
+def errors(kind: str, obj) -> list[str]:
+    """All problems of ``obj`` against schema ``kind`` as 'JSONPATH: message' lines."""
+    out = []
+    for e in sorted(_validator(kind).iter_errors(obj), key=lambda e: list(map(str, e.absolute_path))):
+        out.append(f"{e.json_path}: {e.message}")
+    return out
+
+
+def validate(kind: str, obj, path=None) -> None:
+    """Raise ``InputError(path)`` with the first problem's JSON path when ``obj`` is invalid."""
+    probs = errors(kind, obj)
+    if probs:
+        more = f" (and {len(probs) - 1} more)" if len(probs) > 1 else ""
+        raise InputError(f"does not match the {kind} schema: {probs[0]}{more}", path)

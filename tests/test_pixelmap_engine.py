@@ -1,0 +1,129 @@
+"""IPM engine in closed loop: render frames of a known ground, map them back."""
+
+import cv2
+import numpy as np
+
+from bddmap import geometry as g
+from bddmap.pixelmap import (
+    SOURCE_NONE,
+    PixelmapConfig,
+    TiledMosaic,
+    build_mosaic,
+    detect_hood_rows,
+    ipm_footprint,
+    write_mosaic,
+)
+
+W, H, F = 320, 180, 175.0
+RES = 0.05
+
+
+def ground_texture(x, y):
+    """A world ground pattern: a 2 m checkerboard whose cells encode position."""
+    cx, cy = np.floor(x / 2.0).astype(int), np.floor(y / 2.0).astype(int)
+    v = ((cx * 37 + cy * 91) % 200 + 30).astype(np.uint8)
+    return np.stack([v, 255 - v, ((cx + cy) % 2 * 200 + 20).astype(np.uint8)], axis=-1)
+
+
+def render(pose, K, T, hood=0):
+    """Exact render of the ground for one pose (per-pixel ray casting)."""
+    v, u = np.mgrid[0:H, 0:W]
+    uv = np.c_[u.ravel(), v.ravel()].astype(float)
+    xy, valid = g.unproject_to_ground(K, T, uv)
+    w = g.transform_points(g.world_from_ego(pose), np.nan_to_num(xy))
+    img = ground_texture(w[:, 0], w[:, 1]).reshape(H, W, 3)
+    img[~valid.reshape(H, W)] = (200, 180, 160)
+    if hood:
+        img[H - hood :] = (20, 20, 20)
+    return img
+
+
+def setup():
+    K = g.image_from_camera(F, W, H)
+    T = g.camera_from_ego(np.radians(1.5), np.radians(2.5), 0.0, 1.4)
+    poses = np.array([[i * 0.5, i * 0.2, 0.3 + 0.01 * i] for i in range(20)])
+    return K, T, poses
+
+
+def test_ipm_recovers_ground_texture():
+    K, T, poses = setup()
+    frames = [(i, render(p, K, T, hood=20)) for i, p in enumerate(poses)]
+    cfg = PixelmapConfig(resolution=RES, max_range=12.0, max_lateral=6.0, tile=64)
+    m = build_mosaic(frames, poses, K, T, hood_rows=20, cfg=cfg)
+    img, src = m.to_arrays()
+    grid = m.grid()
+    written = src != SOURCE_NONE
+    assert written.mean() > 0.3
+    # every written pixel shows the ground texture at its world position
+    rows, cols = np.nonzero(written)
+    wxy = g.transform_points(grid.world_from_pixelmap(), np.c_[cols, rows].astype(float))
+    # compare away from the checker edges (interpolation blurs 1 px there)
+    fx, fy = (wxy[:, 0] / 2.0) % 1, (wxy[:, 1] / 2.0) % 1
+    inner = (np.minimum(fx, 1 - fx) > 0.15) & (np.minimum(fy, 1 - fy) > 0.15)
+    expect = ground_texture(wxy[inner, 0], wxy[inner, 1]).astype(int)
+    got = img[rows[inner], cols[inner]].astype(int)
+    assert np.median(np.abs(got - expect)) <= 2
+    assert np.mean(np.abs(got - expect).max(axis=1) < 20) > 0.97
+    # the newest frame overwrites: the last frame's footprint carries its index
+    fp = ipm_footprint(K, T, W, H, 20, cfg)
+    centre = g.transform_points(g.world_from_ego(poses[-1]), fp.ego_polygon.mean(axis=0, keepdims=True))
+    u, v = g.transform_points(grid.pixelmap_from_world(), centre)[0]
+    assert src[int(round(v)), int(round(u))] == len(poses) - 1
+    # the hood colour never reaches the map
+    assert not np.any(np.all(img[written] == (20, 20, 20), axis=1))
+
+
+def test_source_index_points_to_a_frame_that_saw_the_pixel():
+    K, T, poses = setup()
+    frames = [(i, render(p, K, T)) for i, p in enumerate(poses)]
+    cfg = PixelmapConfig(resolution=RES, max_range=12.0, max_lateral=6.0, tile=64)
+    m = build_mosaic(frames, poses, K, T, hood_rows=0, cfg=cfg)
+    _, src = m.to_arrays()
+    grid = m.grid()
+    rng = np.random.default_rng(0)
+    rows, cols = np.nonzero(src != SOURCE_NONE)
+    for k in rng.choice(len(rows), 50, replace=False):
+        i = src[rows[k], cols[k]]
+        w = g.transform_points(grid.world_from_pixelmap(), [[cols[k], rows[k]]])
+        e = g.transform_points(g.inverse(g.world_from_ego(poses[i])), w)
+        uv, depth = g.project_ego_points(K, T, np.c_[e, [0.0]])
+        assert depth[0] > 0 and -2.5 <= uv[0, 0] <= W + 1.5 and -2.5 <= uv[0, 1] <= H + 1.5  # one map pixel of slack
+
+
+def test_tiles_grow_with_area_not_bbox():
+    m = TiledMosaic(0.05, tile=64)
+    patch = np.full((10, 10, 3), 255, np.uint8)
+    valid = np.ones((10, 10), bool)
+    for k in range(50):  # a diagonal of 50 small writes, 1000 px apart
+        m.write(patch, valid, k * 1024, k * 1024, k)
+    assert len(m.tiles) == 50  # not 50 x 50
+    g0 = m.grid()
+    assert g0.width == 49 * 1024 + 10
+
+
+def test_write_mosaic_files(tmp_path):
+    m = TiledMosaic(0.1, tile=16)
+    patch = np.zeros((20, 30, 3), np.uint8)
+    patch[..., 2] = 200
+    valid = np.ones((20, 30), bool)
+    m.write(patch, valid, -5, 7, 3)
+    grid = write_mosaic(m, tmp_path / "pixelmap.png", tmp_path / "pixelmap_source.png")
+    img = cv2.imread(str(tmp_path / "pixelmap.png"))
+    src = cv2.imread(str(tmp_path / "pixelmap_source.png"), cv2.IMREAD_UNCHANGED)
+    assert img.shape == (20, 30, 3) and src.dtype == np.uint16 and (src == 3).all()
+    assert (img[..., 2] == 200).all()
+    assert np.isclose(grid.x0, 0.75) and np.isclose(grid.y0, 0.45)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pixelmap.png", "pixelmap_source.png"]
+
+
+def test_detect_hood_rows():
+    rng = np.random.default_rng(0)
+    frames = []
+    for k in range(10):
+        f = rng.integers(0, 255, size=(100, 64, 3), dtype=np.uint8)
+        f[85:] = 40 + rng.integers(0, 3, size=(15, 64, 3), dtype=np.uint8)  # still hood + noise
+        frames.append(f)
+    n = detect_hood_rows(frames)
+    assert 15 <= n <= 18
+    frames_nohood = [rng.integers(0, 255, size=(100, 64, 3), dtype=np.uint8) for _ in range(10)]
+    assert detect_hood_rows(frames_nohood) == 0

@@ -1,0 +1,45 @@
+import json
+
+import jsonschema
+import pytest
+
+from bddmap import schemas
+from bddmap.errors import InputError
+
+
+@pytest.mark.parametrize("path", sorted(schemas.SCHEMA_DIR.glob("*.schema.json")), ids=lambda p: p.name)
+def test_schema_is_valid_draft_2020_12(path):
+    s = json.loads(path.read_text())
+    assert s["$schema"] == "https://json-schema.org/draft/2020-12/schema"
+    jsonschema.Draft202012Validator.check_schema(s)
+
+
+def _ann(**over):
+    d = {
+        "format": "bddmap.annotation",
+        "version": 1,
+        "clip_id": "c",
+        "frame": "world",
+        "geo_origin": {"latitude": 40.0, "longitude": -73.0, "height": 0.0},
+        "classes": ["divider", "ped_crossing", "boundary"],
+        "source": "truth",
+        "elements": [
+            {"id": "e0", "class": "divider", "class_id": 0,
+             "geometry": {"type": "LineString", "coordinates": [[0, 0], [1, 0]]}},
+        ],
+    }
+    d.update(over)
+    return d
+
+
+def test_annotation_schema_accepts_and_rejects():
+    schemas.validate("annotation", _ann())
+    bad = _ann()
+    bad["elements"][0]["class_id"] = 2
+    with pytest.raises(InputError, match=r"\$\.elements\[0\]"):
+        schemas.validate("annotation", bad, "x.json")
+    bad = _ann()
+    bad["elements"][0]["class"] = "ped_crossing"
+    bad["elements"][0]["class_id"] = 1
+    with pytest.raises(InputError):  # a crossing must be a polygon
+        schemas.validate("annotation", bad)
