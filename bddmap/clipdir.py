@@ -87,12 +87,14 @@ class ClipDir:
     def load_json(self, name: str) -> Any:
         return read_json(self.path(name), what=f"{FILES.get(name, name)}")
 
-    def save_json(self, name: str, obj: dict, record: dict | None = None) -> Path:
-        """Write ``obj`` (a dict) atomically, with ``produced_by`` = ``record`` when given."""
+    def save_json(self, name: str, obj: dict, record: dict | None = None, indent: int | None = 1) -> Path:
+        """Write ``obj`` (a dict) atomically, with ``produced_by`` = ``record`` when given.
+
+        ``indent=None`` writes one compact line (large per-frame arrays)."""
         self.ensure()
         if record is not None:
             obj = {**obj, "produced_by": record}
-        return write_json(self.path(name), obj)
+        return write_json(self.path(name), obj, indent=indent)
 
     # ------------------------------------------------------------------ provenance
     def make_record(self, stage: str, config: Any, inputs: dict[str, str | os.PathLike]) -> dict:

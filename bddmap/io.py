@@ -20,6 +20,15 @@ import numpy as np
 from .errors import InputError
 
 
+def _umask() -> int:
+    m = os.umask(0)
+    os.umask(m)
+    return m
+
+
+_UMASK = _umask()
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success move it onto ``path``.
@@ -33,6 +42,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{suffix}", dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
+    os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs get the usual mode
     try:
         yield tmp_path
         os.replace(tmp_path, path)
@@ -83,8 +93,13 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     return Path(path)
 
 
-def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
-    """Read JSON with one clear error for a missing, empty or malformed file."""
+def read_json(path: str | os.PathLike, what: str = "JSON file", allow_nan: bool = False) -> Any:
+    """Read JSON with one clear error for a missing, empty or malformed file.
+
+    ``allow_nan`` accepts the non-standard ``NaN`` / ``Infinity`` literals (as
+    Python floats) for foreign files that contain them (BDD info JSON); bddmap's
+    own files never do, so they are refused by default.
+    """
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -99,7 +114,7 @@ def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
     if not text.strip():
         raise InputError(f"{what} is empty", path)
     try:
-        return json.loads(text, parse_constant=_reject_constant)
+        return json.loads(text) if allow_nan else json.loads(text, parse_constant=_reject_constant)
     except ValueError as e:
         raise InputError(f"malformed {what}: {e}", path) from None
 

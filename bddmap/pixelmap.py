@@ -211,33 +211,6 @@ def warp_frame(frame: np.ndarray, pose, fp: IpmFootprint, grid_from_world: np.nd
     return patch, valid.astype(bool), int(r0), int(c0)
 
 
-# --------------------------------------------------------------------------- hood
-def detect_hood_rows(frames: Iterable[np.ndarray], max_fraction: float = 0.35) -> int:
-    """Rows at the bottom of the frame that stay the same while the scene moves.
-
-    ``frames``: a sample of frames (>= 5) taken while the vehicle moves.  For each
-    row, the temporal standard deviation of its pixels (median over columns)
-    is compared with the road rows just above; the hood is the longest run of
-    bottom rows whose variation stays below a fraction of the road's.  A small
-    safety margin (2 % of the height) is added when a hood is found.
-    """
-    stack = np.stack([cv2.cvtColor(f, cv2.COLOR_BGR2GRAY).astype(np.float32) for f in frames])
-    if len(stack) < 5:
-        return 0
-    h = stack.shape[1]
-    row_var = np.median(stack.std(axis=0), axis=1)  # (h,)
-    lower = row_var[int(h * 0.55) : int(h * 0.65)]
-    ref = float(np.median(lower)) if len(lower) else float(np.median(row_var))
-    still = row_var < max(0.3 * ref, 1e-6)
-    n = 0
-    limit = int(h * max_fraction)
-    while n < limit and still[h - 1 - n]:
-        n += 1
-    if n == 0:
-        return 0
-    return min(limit, n + int(np.ceil(0.02 * h)))
-
-
 # --------------------------------------------------------------------------- driver
 def _prefetch(frames: Iterable, depth: int = 8) -> Iterator:
     """Decode in a background thread (OpenCV releases the GIL) so decode and warp overlap."""
@@ -311,3 +284,109 @@ def write_mosaic(mosaic: TiledMosaic, png_path, source_path) -> PixelmapGrid:
             wi.close()
             ws.close()
     return grid
+
+
+# --------------------------------------------------------------------------- the stage
+STAGE = "pixelmap"
+
+
+@dataclass(frozen=True)
+class StageResult:
+    clip: object
+    meta: dict
+    skipped: bool
+
+
+def hood_rows_for_clip(video, calibration, frame_count: int, moving=None, margin_frac: float = 0.01) -> int:
+    """Rows of ego hood at the bottom of the clip's frames (never written into the map).
+
+    Uses the calibration's estimate (``hood_v``) when it has one, else estimates it
+    from ~16 frames spread over the moving part of the clip
+    (``bddmap.calibration.estimate_hood``); a margin of ``margin_frac`` of the
+    height is added so the hood's soft edge never leaks into the map.
+    """
+    import cv2
+
+    from .calibration import estimate_hood
+    from .video import VideoReader
+
+    H = calibration.height_px
+    hood_v = calibration.hood_v
+    if hood_v is None:
+        idx = np.arange(frame_count)
+        if moving is not None and np.count_nonzero(moving) >= 16:
+            idx = idx[np.asarray(moving, bool)]
+        pick = idx[np.linspace(0, len(idx) - 1, min(16, len(idx))).astype(int)]
+        with VideoReader(video, frame_count=frame_count) as v:
+            grey = [cv2.cvtColor(v.read(int(i)), cv2.COLOR_BGR2GRAY) for i in sorted(set(pick.tolist()))]
+        hood_v = estimate_hood(grey)
+    if hood_v is None:
+        return 0
+    return int(min(H - 2, H - hood_v + int(np.ceil(margin_frac * H))))
+
+
+def run_stage(clip, config: PixelmapConfig = PixelmapConfig(), force: bool = False, quiet: bool = True) -> StageResult:
+    """The pixel-map stage of a calibrated clip folder: writes ``pixelmap.png``,
+    ``pixelmap_source.png`` and ``pixelmap.json`` (written last: it carries the
+    provenance of all three).  Skips when up to date."""
+    import time
+
+    from .calibration import load_calibration
+    from .clipdir import file_fingerprint
+    from .ingest import load_manifest, source_paths
+    from .progress import progress
+    from .schemas import validate
+    from .trajectory import load_trajectory
+    from .video import VideoReader
+
+    manifest = load_manifest(clip)
+    video, _ = source_paths(clip, manifest)
+    stage_cfg = {"pixelmap": config.to_json()}
+    inputs = {"video": video, "trajectory": clip.path("trajectory"), "calibration": clip.path("calibration")}
+    if not force and clip.is_up_to_date("pixelmap_meta", STAGE, stage_cfg, inputs, outputs=("pixelmap", "pixelmap_source")):
+        return StageResult(clip, clip.load_json("pixelmap_meta"), skipped=True)
+    t0 = time.perf_counter()
+    traj = load_trajectory(clip)
+    cal = load_calibration(clip)
+    n = int(manifest["frame_count"])
+    hood = config.hood_rows if config.hood_rows is not None else hood_rows_for_clip(video, cal, n, traj.moving)
+    poses = traj.poses
+    # frames the car stood still at add nothing but overwrite with the same view: keep them
+    # (the newest frame wins, as the paper does) but never beyond the trajectory.
+    bar = progress(total=(n + config.frame_step - 1) // config.frame_step, desc="pixelmap", quiet=quiet, unit="frame")
+    with VideoReader(video, frame_count=n) as v:
+        mosaic = build_mosaic(
+            v.iter_frames(0, n, config.frame_step), poses, cal.K, cal.camera_from_ego, hood, config,
+            on_frame=lambda i: bar.update(1),
+        )
+    bar.close()
+    if mosaic.extent is None:
+        from .errors import InputError
+
+        raise InputError("no frame could be projected onto the ground", video)
+    grid = write_mosaic(mosaic, clip.path("pixelmap"), clip.path("pixelmap_source"))
+    meta = {
+        "format": "bddmap.pixelmap",
+        "version": 1,
+        "clip_id": manifest["clip_id"],
+        "image": "pixelmap.png",
+        "source_image": "pixelmap_source.png",
+        "width": grid.width,
+        "height": grid.height,
+        "resolution": grid.resolution,
+        "world_from_pixelmap": grid.world_from_pixelmap().tolist(),
+        "geo_origin": traj.origin.to_json(),
+        "frames_written": mosaic.frames_written,
+        "source_none": SOURCE_NONE,
+        "hood_rows": int(hood),
+        "max_range": config.max_range,
+        "tiles": {"size": mosaic.tile, "count": len(mosaic.tiles)},
+    }
+    record = clip.make_record(STAGE, stage_cfg, inputs)
+    record["outputs"] = {k: file_fingerprint(clip.path(k)) for k in ("pixelmap", "pixelmap_source")}
+    validate("pixelmap", {**meta, "produced_by": record}, clip.path("pixelmap_meta"))
+    clip.save_json("pixelmap_meta", meta, record)
+    seconds = time.perf_counter() - t0
+    clip.save_report(STAGE, {"seconds": round(seconds, 3), "frames": mosaic.frames_written, "tiles": len(mosaic.tiles),
+                             "tile_megabytes": round(mosaic.nbytes / 2**20, 1), "hood_rows": int(hood)})
+    return StageResult(clip, {**meta, "produced_by": record}, skipped=False)

@@ -9,7 +9,6 @@ from bddmap.pixelmap import (
     PixelmapConfig,
     TiledMosaic,
     build_mosaic,
-    detect_hood_rows,
     ipm_footprint,
     write_mosaic,
 )
@@ -114,16 +113,3 @@ def test_write_mosaic_files(tmp_path):
     assert (img[..., 2] == 200).all()
     assert np.isclose(grid.x0, 0.75) and np.isclose(grid.y0, 0.45)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["pixelmap.png", "pixelmap_source.png"]
-
-
-def test_detect_hood_rows():
-    rng = np.random.default_rng(0)
-    frames = []
-    for k in range(10):
-        f = rng.integers(0, 255, size=(100, 64, 3), dtype=np.uint8)
-        f[85:] = 40 + rng.integers(0, 3, size=(15, 64, 3), dtype=np.uint8)  # still hood + noise
-        frames.append(f)
-    n = detect_hood_rows(frames)
-    assert 15 <= n <= 18
-    frames_nohood = [rng.integers(0, 255, size=(100, 64, 3), dtype=np.uint8) for _ in range(10)]
-    assert detect_hood_rows(frames_nohood) == 0

@@ -1,0 +1,294 @@
+"""The LabelMe 6.3.1 window of ``bddmap review``: a thin subclass of ``labelme.app.MainWindow``.
+
+What it adds to LabelMe (everything else is LabelMe's own, configured through its
+``config_overrides``: the three classes with fixed colours, exact label
+validation, autosave):
+
+* **Show camera frame** -- in the canvas's right-click menu (at the clicked point)
+  and as the shortcut ``F`` (at the mouse pointer): opens the non-modal
+  ``FrameViewer`` with the frame that saw that ground point
+  (``annotation_tool.logic.FrameLocator``).
+* **Save annotation.json** (``Ctrl+S``): the LabelMe document is converted into the
+  clip's ``annotation.json`` (``logic.save_review``: validated, previous version kept in
+  ``review/history/``).  Closing the window does the same.
+
+The four overridden methods are guards, so LabelMe can never write outside the
+review's own file: ``save_labels`` (every LabelMe save, autosave included, goes to
+``review/labelme.json``, atomically, whatever path LabelMe computed; LabelMe's default
+for ``pixelmap.png`` would be the georeference ``pixelmap.json``),
+``current_label_file_path`` and ``delete_file`` (LabelMe's "delete label file" would
+otherwise delete ``pixelmap.json``), and ``closeEvent`` (save on close).  Actions that
+would open other images or save elsewhere are hidden.  Written against labelme 6.3.1
+(``pyproject.toml`` pins it); ``tests/test_review_gui.py`` checks the hooks.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+from pathlib import Path
+
+from labelme.app import MainWindow
+from PyQt5 import QtCore, QtGui, QtWidgets
+
+from bddmap.errors import BddmapError
+from bddmap.io import atomic_path
+
+from .logic import (
+    DRAW_MODES,
+    FrameLocator,
+    ReviewSession,
+    SaveResult,
+    image_from_widget,
+    labelme_config,
+    open_review,
+    save_review,
+    world_from_view_point,
+)
+from .viewer import FrameViewer
+
+#: LabelMe actions hidden in the review (they open other images or write other files).
+HIDDEN_ACTIONS = ("open", "open_dir", "open_next_img", "open_prev_img", "close", "delete_file", "save", "save_as",
+                  "save_auto", "change_output_dir", "save_with_image_data", "toggle_keep_prev_mode")
+SHOW_FRAME_SHORTCUT = "F"
+SAVE_SHORTCUT = "Ctrl+S"
+
+
+class _SaveFailed(Exception):
+    pass
+
+
+class ReviewWindow(MainWindow):
+    """LabelMe on a review session (``logic.open_review``), with the camera-frame viewer."""
+
+    def __init__(self, session: ReviewSession, locator: FrameLocator | None = None):
+        self.session = session
+        self._pending = False
+        self._context_pos: tuple[float, float] | None = None
+        self._hover_pos: tuple[float, float] | None = None
+        self._locator = locator
+        self._locator_error: str | None = None
+        self._locator_thread: threading.Thread | None = None
+        self.viewer: FrameViewer | None = None
+        overrides = labelme_config()
+        overrides["shortcuts"] = {"save": None}  # Ctrl+S is "Save annotation.json"
+        super().__init__(config_file=None, config_overrides=overrides, file_or_dir=str(session.labelme_path))
+        self._setup_review()
+        if self._locator is None:
+            self._locator_thread = threading.Thread(target=self._load_locator, daemon=True)
+            self._locator_thread.start()
+
+    # ------------------------------------------------------------------ set-up
+    def _setup_review(self) -> None:
+        canvas = self._canvas_widgets.canvas
+        self.setWindowTitle(f"bddmap review - {self.session.clip_id}")
+        self.setAcceptDrops(False)
+        self._docks.file_dock.hide()
+        hidden = {getattr(self._actions, name) for name in HIDDEN_ACTIONS}
+        hidden |= {a for mode, a in self._actions.draw if mode not in DRAW_MODES}
+        for a in hidden:
+            a.setVisible(False)
+            a.setEnabled(False)
+        for bar in self.findChildren(QtWidgets.QToolBar):
+            for wa in bar.actions():
+                w = bar.widgetForAction(wa)
+                if isinstance(w, QtWidgets.QToolButton) and w.defaultAction() in hidden:
+                    wa.setVisible(False)
+        self._actions.save_auto.setChecked(True)
+
+        self.show_frame_menu_action = QtWidgets.QAction(f"Show camera frame\t{SHOW_FRAME_SHORTCUT}", self)
+        self.show_frame_menu_action.setStatusTip("open the camera frame that saw this ground point")
+        self.show_frame_menu_action.triggered.connect(lambda: self.show_frame_at(self._context_pos))
+        self.show_frame_action = QtWidgets.QAction("Show camera frame at the pointer", self)
+        self.show_frame_action.setShortcut(SHOW_FRAME_SHORTCUT)
+        self.show_frame_action.triggered.connect(lambda: self.show_frame_at(self._hover_pos))
+        self.save_annotation_action = QtWidgets.QAction("Save annotation.json", self)
+        self.save_annotation_action.setShortcut(SAVE_SHORTCUT)
+        self.save_annotation_action.setStatusTip("convert the review into the clip's annotation.json")
+        self.save_annotation_action.triggered.connect(self.save_annotation)
+
+        menu = canvas.menus[0]
+        first = menu.actions()[0] if menu.actions() else None
+        menu.insertAction(first, self.show_frame_menu_action)
+        if first is not None:
+            menu.insertSeparator(first)
+        review_menu = self.menuBar().addMenu("&Review")
+        review_menu.addAction(self.save_annotation_action)
+        review_menu.addAction(self.show_frame_action)
+        self._menus.file.insertAction(self._menus.file.actions()[0], self.save_annotation_action)
+        self.addAction(self.show_frame_action)
+        self.addAction(self.save_annotation_action)
+        for bar in self.findChildren(QtWidgets.QToolBar):
+            if bar.windowTitle() == "Tools":
+                bar.addAction(self.save_annotation_action)
+
+        canvas.installEventFilter(self)
+        canvas.mouse_moved.connect(self._on_mouse_moved)
+        self.state_label = QtWidgets.QLabel()
+        self.statusBar().addPermanentWidget(self.state_label)
+        self._set_pending(False)
+        for note in self.session.notes:
+            self.show_status_message(note, 10000)
+
+    def _load_locator(self) -> None:
+        try:
+            self._locator = FrameLocator.from_clip(self.session.paths.root)
+        except BddmapError as e:
+            self._locator_error = str(e)
+
+    def locator(self) -> FrameLocator | None:
+        """The clip's frame locator (loaded in the background at start)."""
+        if self._locator is None and self._locator_thread is not None:
+            self._locator_thread.join()
+        return self._locator
+
+    # ------------------------------------------------------------------ pointer
+    def eventFilter(self, obj: QtCore.QObject, event: QtCore.QEvent) -> bool:
+        canvas = self._canvas_widgets.canvas
+        if obj is canvas and event.type() == QtCore.QEvent.MouseButtonPress and event.button() == QtCore.Qt.RightButton:
+            self._context_pos = self.image_pos(event.localPos())
+        return super().eventFilter(obj, event)
+
+    def image_pos(self, widget_pos: QtCore.QPointF) -> tuple[float, float]:
+        """LabelMe image coordinates of a canvas widget position."""
+        c = self._canvas_widgets.canvas
+        return image_from_widget(widget_pos.x(), widget_pos.y(), c.scale, (c.width(), c.height()),
+                                 (c.pixmap.width(), c.pixmap.height()))
+
+    def _on_mouse_moved(self, pos: QtCore.QPointF) -> None:
+        self._hover_pos = (pos.x(), pos.y())
+
+    # ------------------------------------------------------------------ the frame viewer
+    def show_frame_at(self, image_pos: tuple[float, float] | None) -> FrameViewer | None:
+        """Open (or update) the viewer for LabelMe image point ``image_pos``."""
+        if image_pos is None:
+            self.show_status_message("Point at the map first (right-click a point, or press F over it).", 5000)
+            return None
+        locator = self.locator()
+        if locator is None:
+            self._warn("Camera frames unavailable", f"Cannot look up camera frames: {self._locator_error}")
+            return None
+        xy = world_from_view_point(self.session.view, *image_pos)
+        hit = locator.lookup(xy)
+        if self.viewer is None:
+            self.viewer = FrameViewer(locator, self)
+        self.viewer.show_hit(hit)
+        self.viewer.show()
+        self.viewer.raise_()
+        msg = f"world ({xy[0]:.2f}, {xy[1]:.2f}) m: " + (f"frame {hit.frame}" if hit.frame is not None else "no frame")
+        self.show_status_message(msg, 5000)
+        return self.viewer
+
+    # ------------------------------------------------------------------ saving (guards)
+    def save_labels(self, label_path: str) -> bool:  # noqa: ARG002 - LabelMe's path is ignored on purpose
+        """Every LabelMe save goes to ``review/labelme.json``, atomically."""
+        target = self.session.labelme_path
+        try:
+            with atomic_path(target) as tmp:
+                if not super().save_labels(str(tmp)):
+                    raise _SaveFailed
+        except _SaveFailed:
+            return False
+        self._label_file_path = str(target)
+        self._set_pending(True)
+        return True
+
+    def current_label_file_path(self) -> str:
+        return str(self.session.labelme_path)
+
+    def delete_file(self) -> None:
+        self.show_status_message("Deleting files is disabled in bddmap review.", 5000)
+
+    def save_annotation(self) -> SaveResult:
+        """Write the current shapes to ``review/labelme.json`` and convert them into
+        ``annotation.json``."""
+        if not self.save_labels(str(self.session.labelme_path)):
+            res = SaveResult(ok=False, error="could not write review/labelme.json")
+        else:
+            res = save_review(self.session)
+        if res.ok:
+            self._set_pending(False)
+            if res.changed:
+                kept = f"; previous version kept as {res.backup.relative_to(self.session.paths.root)}" if res.backup else ""
+                self.show_status_message(f"Saved {res.elements} elements to annotation.json{kept}", 8000)
+            else:
+                self.show_status_message("annotation.json is up to date", 5000)
+        else:
+            self._warn("Not saved to annotation.json",
+                       f"{res.error}\n\nYour edits are kept in review/labelme.json; fix the shape and save again.")
+        return res
+
+    def _set_pending(self, pending: bool) -> None:
+        self._pending = pending
+        if getattr(self, "state_label", None) is not None:
+            self.state_label.setText(
+                "annotation.json: unsaved edits (autosaved draft)" if pending else "annotation.json: saved")
+
+    @property
+    def pending(self) -> bool:
+        return self._pending
+
+    def closeEvent(self, event: QtGui.QCloseEvent) -> None:
+        super().closeEvent(event)  # LabelMe's own prompt (autosave: none) and window settings
+        if not event.isAccepted():
+            return
+        if self._pending:
+            res = self.save_annotation()
+            if not res.ok and not self._confirm_close_unsaved(res):
+                event.ignore()
+                return
+        if self.viewer is not None:
+            self.viewer.close()
+        if self._locator is not None:
+            self._locator.close()
+
+    # ------------------------------------------------------------------ dialogs (replaceable in tests)
+    def _warn(self, title: str, text: str) -> None:
+        QtWidgets.QMessageBox.warning(self, title, text)
+
+    def _confirm_close_unsaved(self, res: SaveResult) -> bool:
+        answer = QtWidgets.QMessageBox.question(
+            self, "Close without annotation.json?",
+            f"The review could not be saved to annotation.json:\n{res.error}\n\n"
+            "Close anyway? Your edits stay in review/labelme.json and are reopened next time.",
+            QtWidgets.QMessageBox.Close | QtWidgets.QMessageBox.Cancel, QtWidgets.QMessageBox.Cancel)
+        return answer == QtWidgets.QMessageBox.Close
+
+
+# =========================================================================== entry point
+def _check_display() -> None:
+    if sys.platform.startswith("linux") and not (
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or os.environ.get("QT_QPA_PLATFORM")
+    ):
+        raise BddmapError("no display: run it on a desktop (DISPLAY or WAYLAND_DISPLAY is unset); "
+                          "`bddmap review --prepare-only` writes review/labelme.json without a window")
+
+
+def _quiet_labelme() -> None:
+    from loguru import logger
+
+    logger.remove()
+    logger.add(sys.stderr, level="WARNING")
+
+
+def run_review(clip_dir, max_side: int | None = None, max_pixels: int | None = None, quiet: bool = False) -> int:
+    """Open the review window on a clip folder and run until it is closed."""
+    kwargs = {k: v for k, v in (("max_side", max_side), ("max_pixels", max_pixels)) if v is not None}
+    session = open_review(clip_dir, **kwargs)
+    _check_display()
+    if not quiet:
+        for note in session.notes:
+            print(f"{session.clip_id}: {note}")
+        print(f"{session.clip_id}: reviewing {session.opened_from} in {Path(session.labelme_path)}")
+    _quiet_labelme()
+    app = QtWidgets.QApplication.instance() or QtWidgets.QApplication([sys.argv[0]])
+    app.setApplicationName("bddmap review")
+    win = ReviewWindow(session)
+    win.show()
+    win.raise_()
+    rc = app.exec_()
+    if not quiet:
+        state = "unsaved edits kept in review/labelme.json" if win.pending else "annotation.json saved"
+        print(f"{session.clip_id}: {state}")
+    return int(rc)

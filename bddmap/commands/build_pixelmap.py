@@ -1,0 +1,42 @@
+"""``bddmap build-pixelmap CLIP.mov``: the whole pipeline for one clip."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from ..pipeline import PipelineConfig, process_clip
+from .common import add_force, add_quiet, positive_float
+
+HELP = "trajectory -> calibration -> IPM ground-plane pixel map (+ source-frame raster) -> pre-annotations"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("video", type=Path, metavar="CLIP.mov", help="the clip's video")
+    p.add_argument("--info", type=Path, help="its info JSON (default: found beside the video or in an info/ folder)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="clip folder (default: ../clips/<id>/ for a video in videos/, else <video folder>/<id>/)")
+    p.add_argument("--resolution", type=positive_float, default=0.05, metavar="M_PER_PX", help="pixel-map resolution (default 0.05 m/px)")
+    p.add_argument("--max-range", type=positive_float, default=22.0, metavar="M", help="use the ground up to this far ahead (default 22 m)")
+    p.add_argument("--focal", type=positive_float, metavar="PX", help="focal length in pixels (default 700 x width / 1280)")
+    p.add_argument("--lanes", type=Path, metavar="FILE", help="lane lines per frame from another detector (data_spec/lanes.md)")
+    add_force(p)
+    add_quiet(p)
+
+
+def run(args) -> int:
+    cfg = PipelineConfig(lanes_path=args.lanes)
+    cfg = replace(cfg, pixelmap=replace(cfg.pixelmap, resolution=args.resolution, max_range=args.max_range),
+                  calibration=replace(cfg.calibration, focal=args.focal))
+    res = process_clip(args.video, info=args.info, clip_dir=args.out, config=cfg, force=args.force, quiet=args.quiet)
+    if res.status != "accepted":
+        print(f"{args.video}: rejected ({res.reason}): {res.message} [recorded in {res.clip.path('clip')}]", file=sys.stderr)
+        return 1
+    m = res.pixelmap
+    done = ", ".join(f"{k} {v}" for k, v in res.stages.items())
+    print(
+        f"{res.clip.root}: accepted: {m['frames_written']} frames, pixel map {m['width']} x {m['height']} px "
+        f"({m['width'] * m['resolution']:.0f} x {m['height'] * m['resolution']:.0f} m at {m['resolution']} m/px), "
+        f"{res.seconds:.1f} s ({done})"
+    )
+    return 0

@@ -1,0 +1,47 @@
+"""``bddmap calibrate CLIP.mov``: camera intrinsics, mount yaw/pitch and height of a clip."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from ..calibration import CalibrationConfig, run_stage
+from ..errors import RejectedClip
+from ..ingest import ingest
+from ..trajectory import run_stage as run_trajectory
+from .common import add_force, add_quiet, positive_float
+
+HELP = "estimate the camera of a clip (K, mount yaw/pitch, height) from its ego-lane lines on straight road"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("video", type=Path, metavar="CLIP.mov", help="the clip's video")
+    p.add_argument("--info", type=Path, help="its info JSON (default: found beside the video or in an info/ folder)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="clip folder (default: as for `bddmap trajectory`)")
+    p.add_argument("--focal", type=positive_float, metavar="PX", help="focal length in pixels (default 700 x width / 1280)")
+    p.add_argument("--lane-width", type=positive_float, default=3.6, metavar="M",
+                   help="width of the ego lane that fixes the camera height (default 3.6 m)")
+    p.add_argument("--height", type=positive_float, metavar="M", help="camera height above the ground, if known (overrides --lane-width)")
+    p.add_argument("--lanes", type=Path, metavar="FILE",
+                   help="lane lines per frame from another detector (data_spec/lanes.md) instead of the built-in one")
+    add_force(p)
+    add_quiet(p)
+
+
+def run(args) -> int:
+    config = CalibrationConfig(focal=args.focal, lane_width=args.lane_width, height=args.height).check()
+    ing = ingest(args.video, info=args.info, clip_dir=args.out, force=args.force, quiet=args.quiet)
+    try:
+        run_trajectory(ing.clip, force=args.force)
+        res = run_stage(ing.clip, config, lanes_path=args.lanes, force=args.force, quiet=args.quiet)
+    except RejectedClip as r:
+        print(f"{args.video}: rejected ({r.reason}): {r.message}", file=sys.stderr)
+        return 1
+    c = res.calibration
+    state = "up to date" if res.skipped else "calibration written"
+    print(
+        f"{res.clip.path('calibration')}: {state}: yaw {c.yaw_deg:+.2f} deg, pitch {c.pitch_deg:+.2f} deg, "
+        f"height {c.camera_height:.2f} m, {c.spread.get('n_inliers')} of {c.spread.get('n_key_frames')} key frames agree, "
+        f"spread yaw {c.spread.get('yaw_deg', 0):.2f} / pitch {c.spread.get('pitch_deg', 0):.2f} deg"
+    )
+    return 0

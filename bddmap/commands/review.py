@@ -1,0 +1,70 @@
+"""``bddmap review CLIP_DIR``: LabelMe on the clip's pixel map; right-click a point -> its camera frame.
+
+Parses arguments and calls ``annotation_tool`` (``data_spec/review.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..errors import BddmapError
+
+HELP = "review a clip's pixel map in LabelMe (right-click a point: the camera frame that saw it) -> annotation.json"
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
+    return v
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from annotation_tool.logic import DEFAULT_MAX_PIXELS, DEFAULT_MAX_SIDE
+
+    p.add_argument("clip_dir", type=Path, metavar="CLIP_DIR", help="a clip folder with pixelmap.png (bddmap build-pixelmap)")
+    p.add_argument("--max-side", type=_positive_int, default=DEFAULT_MAX_SIDE, metavar="PX",
+                   help=f"show maps larger than this on a side downscaled (default {DEFAULT_MAX_SIDE})")
+    p.add_argument("--max-megapixels", type=float, default=DEFAULT_MAX_PIXELS / 1e6, metavar="MPX",
+                   help=f"... or larger than this many megapixels (default {DEFAULT_MAX_PIXELS / 1e6:g})")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--prepare-only", action="store_true",
+                      help="write review/labelme.json (for plain `labelme`) and exit, without a window")
+    mode.add_argument("--convert", action="store_true",
+                      help="convert review/labelme.json into annotation.json (previous version kept) and exit")
+    p.add_argument("--quiet", "-q", action="store_true", help="no messages")
+
+
+def run(args) -> int:
+    from annotation_tool.logic import open_review, save_review
+
+    if not args.max_megapixels > 0:
+        raise BddmapError("--max-megapixels must be positive")
+    limits = {"max_side": args.max_side, "max_pixels": int(args.max_megapixels * 1e6)}
+    if args.prepare_only or args.convert:
+        session = open_review(args.clip_dir, **limits)
+        if not args.quiet:
+            for note in session.notes:
+                print(f"{session.clip_id}: {note}")
+        if args.prepare_only:
+            if not args.quiet:
+                print(f"{session.clip_id}: {session.opened_from} -> {session.labelme_path} (open it with: labelme "
+                      f"{session.labelme_path})")
+            return 0
+        res = save_review(session)
+        if not res.ok:
+            raise BddmapError(res.error)
+        if not args.quiet:
+            what = "unchanged" if not res.changed else f"{res.elements} elements" + (
+                f" (previous kept as {res.backup})" if res.backup else "")
+            print(f"{session.clip_id}: {session.labelme_path} -> {res.annotation}: {what}")
+        return 0
+    try:
+        from annotation_tool.app import run_review
+    except ImportError as e:
+        raise BddmapError(f"the review window needs labelme 6.3.1 and PyQt5 (pip install -e '.[review]'): {e}") from None
+    return run_review(args.clip_dir, quiet=args.quiet, **limits)

@@ -1,0 +1,43 @@
+"""``bddmap trajectory CLIP.mov``: ingest a clip and compute its per-frame GPS trajectory."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from ..errors import RejectedClip
+from ..ingest import ingest
+from ..trajectory import run_stage
+from .common import add_force, add_quiet
+
+HELP = "ingest a clip (video + info JSON) and compute one smoothed GPS pose per frame"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("video", type=Path, metavar="CLIP.mov", help="the clip's video")
+    p.add_argument("--info", type=Path, help="its info JSON (default: found beside the video or in an info/ folder)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        metavar="DIR",
+        help="clip folder (default: ../clips/<id>/ for a video in a videos/ folder, else <video folder>/<id>/)",
+    )
+    add_force(p)
+    add_quiet(p)
+
+
+def run(args) -> int:
+    ing = ingest(args.video, info=args.info, clip_dir=args.out, force=args.force, quiet=args.quiet)
+    try:
+        res = run_stage(ing.clip, force=args.force)
+    except RejectedClip as r:
+        print(f"{args.video}: rejected ({r.reason}): {r.message}", file=sys.stderr)
+        return 1
+    t, rep = res.trajectory, res.trajectory.report
+    state = "up to date" if res.skipped else "trajectory written"
+    print(
+        f"{res.clip.path('trajectory')}: {state}: {t.frame_count} frames, "
+        f"{rep.get('distance_travelled_m', 0):.0f} m travelled, {rep.get('n_used')} GPS fixes "
+        f"(median accuracy {rep.get('median_accuracy_m') or float('nan'):.0f} m), moving {100 * t.moving.mean():.0f} %"
+    )
+    return 0

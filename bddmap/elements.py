@@ -1,0 +1,218 @@
+"""The elements stage: vectorized pre-annotations (``elements.json``) of one clip.
+
+Paper appendix A.2: "road elements extracted by a model are transformed to the
+ground plane ... the road elements related points are filtered and vectorized
+into instance level lanes and boundaries"; a person then reviews them.  bddmap's
+extractor is classical (no trained weights); the method and the attributes are
+documented in ``data_spec/elements.md``:
+
+1. evidence (``bddmap.elements_detect``): every ``frame_step``-th frame of the
+   moving car is projected onto the ground with its pose and the clip's camera (the
+   pixel-map engine's homography), paint / yellow / paint-free ground are measured
+   per pixel and voted into a tiled 0.1 m world grid;
+2. vectorization (``bddmap.elements_vector``): cells painted in enough of the frames
+   that saw them -> thin marks -> centre lines of connected pieces -> pieces linked
+   along their direction into instances -> smoothed polylines with style
+   (solid / dashed / double), colour and confidence (dividers); the road surface
+   connected to the driven path -> its border where both sides were seen
+   (boundaries); groups of parallel wide stripes (pedestrian crossings);
+3. ``elements.json`` (``bddmap.annotation`` format, source "elements", world frame).
+
+The stage reads ``trajectory.json`` and ``calibration.json`` (estimated in
+production; see ``bddmap.elements_eval.truth_clip_folder`` for true ones) and
+``pixelmap.json`` when present (for the hood rows), writes ``elements.json`` with a
+provenance record and ``reports/elements.json``, and skips when up to date.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+
+from .annotation import Annotation, Element, save_annotation
+from .elements_detect import EvidenceGrid, detect_frame
+from .errors import BddmapError
+
+STAGE = "elements"
+
+
+@dataclass(frozen=True)
+class ElementsConfig:
+    # ---- frames and footprint
+    frame_step: int = 3  # use every n-th frame ...
+    min_move: float = 0.5  # ... and only when the car moved at least this far (m) since the last used one
+    max_range: float = 20.0  # ground used per frame: up to this far ahead of the camera (m) ...
+    max_lateral: float = 12.0  # ... this far to each side (m) ...
+    min_range: float = 0.0  # ... and no nearer (m)
+    horizon_margin_deg: float = 4.0  # rows at least this angle below the horizon
+    hood_margin_frac: float = 0.01  # extra rows above the hood, fraction of the height
+    # ---- per-frame detection (bddmap.elements_detect)
+    det_resolution: float = 0.1  # m per pixel of the per-frame ground patch
+    acc_resolution: float = 0.1  # m per cell of the accumulator (a multiple of det_resolution)
+    paint_max_width: float = 0.7  # top-hat square (m): bright marks narrower than this are paint
+    paint_contrast: float = 16.0  # paint is brighter than the ground around it by this (grey levels) ...
+    paint_contrast_rel: float = 0.22  # ... and by this fraction of the ground's grey
+    yellow_rb: float = 45.0  # yellow paint: red - blue above this (levels)
+    # ---- accumulation and filtering
+    min_visits: int = 3  # a cell counts as seen after this many frames
+    paint_ratio: float = 0.35  # a cell is paint when painted in this fraction of the frames that saw it
+    min_piece_length: float = 0.6  # m: shorter paint pieces are dropped (specks)
+    # ---- dividers
+    link_gap: float = 12.0  # m: largest gap between pieces of one line (dash gaps, occlusions)
+    link_lateral: float = 0.35  # m: largest sideways miss when extending a piece across a gap
+    link_angle_deg: float = 12.0  # largest angle between a piece and the gap it jumps
+    double_max_sep: float = 0.5  # m: two parallel lines this close are one double line ...
+    double_min_width: float = 0.42  # m: ... and so is one painted band at least this wide (two merged lines)
+    min_divider_length: float = 4.0  # m: shorter instances are dropped
+    solid_coverage: float = 0.6  # painted fraction of its length above which a line is solid
+    # ---- boundaries
+    road_chroma: float = 14.0  # road surface is grey: chroma below this
+    road_open: float = 1.5  # m: radius of the opening that cuts leaks out of the road surface
+    shoulder_max: float = 1.2  # m: road beyond the outermost solid line reaches at most this far
+    min_boundary_length: float = 4.0  # m
+    # ---- crossings
+    stripe_min_width: float = 0.3  # m: paint pieces at least this wide are crossing stripes
+    min_stripes: int = 3  # a crossing has at least this many stripes
+    # ---- output
+    vertex_spacing: float = 1.5  # m between vertices of the output polylines
+    smooth_sigma: float = 1.0  # m: Gaussian smoothing along the lines
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> "ElementsConfig":
+        """Build from a dict; unknown keys are refused."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise BddmapError(f"invalid elements config: unknown key {unknown[0]!r}")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class ElementsResult:
+    elements: tuple[Element, ...]
+    grid: EvidenceGrid | None
+    stats: dict
+
+
+def _used_frames(poses: np.ndarray, frame_step: int, min_move: float) -> list[int]:
+    """Frame indices to use: every ``frame_step``-th with a finite pose, once the car moved ``min_move``."""
+    out, last = [], None
+    for i in range(0, len(poses), max(1, int(frame_step))):
+        p = poses[i]
+        if not np.all(np.isfinite(p)):
+            continue
+        if last is not None and np.hypot(*(p[:2] - last[:2])) < min_move:
+            continue
+        out.append(i)
+        last = p
+    return out
+
+
+def accumulate(frames, poses: np.ndarray, K, cam_from_ego, hood_rows: int, cfg: ElementsConfig = ElementsConfig(),
+               on_frame=None) -> EvidenceGrid:
+    """Vote the evidence of every ``(index, frame)`` into an :class:`EvidenceGrid`."""
+    from .pixelmap import PixelmapConfig, ipm_footprint
+
+    grid = EvidenceGrid(cfg.acc_resolution)
+    fp = None
+    pcfg = PixelmapConfig(resolution=cfg.det_resolution, max_range=cfg.max_range, max_lateral=cfg.max_lateral,
+                          min_range=cfg.min_range, horizon_margin_deg=cfg.horizon_margin_deg)
+    for index, frame in frames:
+        if fp is None:
+            fp = ipm_footprint(K, cam_from_ego, frame.shape[1], frame.shape[0], hood_rows, pcfg)
+        ev = detect_frame(frame, poses[index], fp, cfg)
+        if ev is not None:
+            grid.add(ev)
+        if on_frame is not None:
+            on_frame(index)
+    return grid
+
+
+def extract_elements(frames, poses: np.ndarray, K, cam_from_ego, hood_rows: int,
+                     cfg: ElementsConfig = ElementsConfig(), on_frame=None) -> ElementsResult:
+    """The whole extractor on ``(index, frame)`` pairs (indices into ``poses`` (N, 3))."""
+    from .elements_vector import vectorize
+
+    t0 = time.perf_counter()
+    grid = accumulate(frames, poses, K, cam_from_ego, hood_rows, cfg, on_frame)
+    t1 = time.perf_counter()
+    if grid.extent is None:
+        return ElementsResult((), grid, {"frames": 0, "seconds_accumulate": round(t1 - t0, 3), "seconds_vectorize": 0.0})
+    elements, vstats = vectorize(grid, poses, cfg)
+    t2 = time.perf_counter()
+    stats = {"frames": grid.frames, "tiles": len(grid.tiles), "accumulator_megabytes": round(grid.nbytes / 2**20, 1),
+             "seconds_accumulate": round(t1 - t0, 3), "seconds_vectorize": round(t2 - t1, 3), **vstats}
+    return ElementsResult(tuple(elements), grid, stats)
+
+
+# --------------------------------------------------------------------------- the stage
+@dataclass(frozen=True)
+class StageResult:
+    clip: object
+    annotation: Annotation
+    report: dict
+    skipped: bool
+
+
+def run_stage(clip, config: ElementsConfig = ElementsConfig(), force: bool = False, quiet: bool = True) -> StageResult:
+    """The elements stage of a clip folder with ``trajectory.json`` and ``calibration.json``
+    (and usually ``pixelmap.json``): writes ``elements.json`` and ``reports/elements.json``.
+    Skips when up to date (same config, video, trajectory, calibration and pixel-map meta)."""
+    from .annotation import load_annotation
+    from .calibration import load_calibration
+    from .ingest import load_manifest, source_paths
+    from .pixelmap import hood_rows_for_clip
+    from .progress import progress
+    from .trajectory import load_trajectory
+    from .video import VideoReader
+
+    manifest = load_manifest(clip)
+    video, _ = source_paths(clip, manifest)
+    stage_cfg = {"elements": config.to_json()}
+    inputs = {"video": video, "trajectory": clip.path("trajectory"), "calibration": clip.path("calibration")}
+    if clip.exists("pixelmap_meta"):
+        inputs["pixelmap_meta"] = clip.path("pixelmap_meta")
+    if not force and clip.is_up_to_date("elements", STAGE, stage_cfg, inputs):
+        report = {}
+        try:
+            report = clip.load_json("reports/elements.json")
+        except BddmapError:
+            pass
+        return StageResult(clip, load_annotation(clip.path("elements")), report, skipped=True)
+    t0 = time.perf_counter()
+    traj = load_trajectory(clip)
+    cal = load_calibration(clip)
+    n = int(manifest["frame_count"])
+    H = cal.height_px
+    if "pixelmap_meta" in inputs:
+        hood = int(clip.load_json("pixelmap_meta").get("hood_rows", 0))
+    else:
+        hood = hood_rows_for_clip(video, cal, n, traj.moving, margin_frac=config.hood_margin_frac)
+    hood = int(min(H - 2, max(hood, 0)))
+    poses = traj.poses
+    used = _used_frames(poses[:n], config.frame_step, config.min_move)
+    bar = progress(total=len(used), desc="elements", quiet=quiet, unit="frame")
+
+    def frames():
+        with VideoReader(video, frame_count=n) as v:
+            for i in used:
+                yield i, v.read(i)
+
+    res = extract_elements(frames(), poses, cal.K, cal.camera_from_ego, hood, config, on_frame=lambda i: bar.update(1))
+    bar.close()
+    ann = Annotation(clip_id=manifest["clip_id"], geo_origin=traj.origin, elements=res.elements, source="elements")
+    record = clip.make_record(STAGE, stage_cfg, inputs)
+    save_annotation(clip.path("elements"), ann, record)
+    seconds = time.perf_counter() - t0
+    counts = {c: len(ann.of_class(c)) for c in ("divider", "ped_crossing", "boundary")}
+    report = {"seconds": round(seconds, 3), "frames_used": len(used), "hood_rows": hood, "counts": counts, **res.stats}
+    clip.save_report(STAGE, report)
+    return StageResult(clip, ann, report, skipped=False)
+
+
+__all__ = ["ElementsConfig", "ElementsResult", "StageResult", "accumulate", "extract_elements", "run_stage", "STAGE"]

@@ -1,0 +1,656 @@
+"""Vectorization of the accumulated ground evidence into map elements (the elements stage).
+
+Input: an :class:`bddmap.elements_detect.EvidenceGrid` (0.1 m world cells with
+visit / paint / yellow counts and the mean paint-free ground) and the clip's poses.
+Output: ``bddmap.annotation.Element`` instances in the world frame.  Steps
+(``data_spec/elements.md``):
+
+1. **paint cells**: seen by ``min_visits`` frames and painted in ``paint_ratio`` of them;
+   8-connected pieces shorter than ``min_piece_length`` are dropped;
+2. **centre lines**: per piece, geodesic distance (Dijkstra over the cells) from one
+   end; cells binned every 0.5 m of it and averaged -> an ordered polyline (works for
+   dashes, long curved solid lines and merged double lines alike);
+3. **crossings**: pieces wider than ``stripe_min_width`` and 1.2-5 m long, in groups of
+   ``min_stripes`` parallel neighbours -> one oriented rectangle (ped_crossing);
+4. **linking**: piece ends are joined across gaps (dash gaps, occlusions) when the gap
+   continues both pieces' directions -- the chord of a circular arc bisects its end
+   tangents, so the sideways miss is ``gap * |sin(chord - mean tangent)|`` -- greedily by
+   miss, each end once, no cycles;
+5. **instances**: chains of pieces; parallel chains within ``double_max_sep`` merge
+   into one double line; style from the painted fraction of the length (solid /
+   dashed) or the merge (double), colour from the yellow votes; chains must have road
+   on both sides (a curb ridge has not);
+6. **road surface**: cells whose paint-free ground is darker than an Otsu threshold and
+   grey (``road_chroma``), or paint; solid lines cut it, the pieces touching the driven
+   path form the road, shoulders beyond the outermost lines are kept up to
+   ``shoulder_max`` from them (a shadow on the sidewalk looks like asphalt; this cuts it
+   off); its outline where the outside was seen too -> boundaries;
+7. every line: smoothed (Gaussian, ``smooth_sigma`` along the arc length) and
+   resampled every ``vertex_spacing`` m; a confidence from its length and support.
+
+Convention: rasters are the evidence grid's written extent (``EvidenceGrid.grid()``,
+a ``PixelmapGrid``: cell (u = col, v = row) at world ``(x0 + r u, y0 - r v)``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+from shapely.geometry import LineString, Polygon
+
+from .annotation import Element
+
+BIN_M = 0.5  # m of geodesic length per centre-line vertex of a piece
+
+
+# =========================================================================== helpers
+def _world(grid, rows, cols) -> np.ndarray:
+    return np.c_[grid.x0 + grid.resolution * np.asarray(cols, float), grid.y0 - grid.resolution * np.asarray(rows, float)]
+
+
+def _cells(grid, xy) -> np.ndarray:
+    """(n, 2) world -> (n, 2) float (col, row)."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    return np.c_[(xy[:, 0] - grid.x0) / grid.resolution, (grid.y0 - xy[:, 1]) / grid.resolution]
+
+
+def _arclen(p: np.ndarray) -> np.ndarray:
+    return np.r_[0.0, np.cumsum(np.hypot(*np.diff(p, axis=0).T))] if len(p) else np.zeros(0)
+
+
+def resample_polyline(p: np.ndarray, step: float) -> np.ndarray:
+    """Points every ``step`` m along ``p`` (n, 2), both ends kept (at least 2 points)."""
+    s = _arclen(p)
+    L = s[-1]
+    if L <= 0:
+        return p[[0, -1]] if len(p) else p
+    n = max(2, int(math.ceil(L / step)) + 1)
+    q = np.linspace(0.0, L, n)
+    keep = np.r_[True, np.diff(s) > 1e-9]
+    s, p = s[keep], p[keep]
+    return np.c_[np.interp(q, s, p[:, 0]), np.interp(q, s, p[:, 1])]
+
+
+def smooth_polyline(p: np.ndarray, sigma: float, step: float) -> np.ndarray:
+    """Gaussian smoothing along the arc length (ends pinned), resampled every ``step`` m."""
+    from scipy.ndimage import gaussian_filter1d
+
+    if len(p) < 2:
+        return p
+    fine = resample_polyline(p, 0.25)
+    if sigma > 0 and len(fine) > 4:
+        sg = sigma / 0.25
+        # reflect about the end points (odd extension): keeps the ends in place and straight
+        pad = min(len(fine) - 1, int(3 * sg) + 1)
+        ext = np.r_[2 * fine[0] - fine[pad:0:-1], fine, 2 * fine[-1] - fine[-2 : -pad - 2 : -1]]
+        sm = gaussian_filter1d(ext, sg, axis=0, mode="nearest")[pad : pad + len(fine)]
+        fine = sm
+    return resample_polyline(fine, step)
+
+
+def _confidence(length: float, support: float, scale: float) -> float:
+    """(0, 1): grows with the length (scale m) and the support (0..1)."""
+    c = (1.0 - math.exp(-length / scale)) * (0.4 + 0.6 * float(np.clip(support, 0.0, 1.0)))
+    return float(np.clip(c, 0.01, 0.99))
+
+
+# =========================================================================== paint pieces
+def paint_pieces(paint: np.ndarray, grid, min_area_cells: int):
+    """Label the paint mask (8-connected).  Returns (labels, list of piece dicts with
+    ``label``, ``rows``, ``cols``, ``line`` (ordered world polyline), ``length`` (m),
+    ``width`` (m), ``area`` (m^2))."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(paint.astype(np.uint8), connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area_cells
+    lab = np.where(keep[labels], labels, 0)
+    rr, cc = np.nonzero(lab)
+    N = len(rr)
+    if N == 0:
+        return lab, []
+    node = np.full(lab.shape, -1, np.int64)
+    node[rr, cc] = np.arange(N)
+    H, W = lab.shape
+    src, dst, wts = [], [], []
+    for dr, dc, w in ((0, 1, 1.0), (1, 0, 1.0), (1, 1, math.sqrt(2)), (1, -1, math.sqrt(2))):
+        r2, c2 = rr + dr, cc + dc
+        ok = (r2 < H) & (c2 >= 0) & (c2 < W)
+        b = np.full(N, -1, np.int64)
+        b[ok] = node[r2[ok], c2[ok]]
+        m = b >= 0
+        src.append(np.nonzero(m)[0])
+        dst.append(b[m])
+        wts.append(np.full(int(m.sum()), w))
+    lbl = lab[rr, cc]
+    order = np.argsort(lbl, kind="stable")
+    ul, first = np.unique(lbl[order], return_index=True)
+    S = N  # super source
+
+    def from_sources(seeds):
+        s = np.concatenate(src + [np.full(len(seeds), S)])
+        d = np.concatenate(dst + [seeds])
+        w = np.concatenate(wts + [np.full(len(seeds), 1e-6)])
+        G = csr_matrix((w, (s, d)), shape=(N + 1, N + 1))
+        return dijkstra(G, directed=False, indices=S)[:N]
+
+    d1 = from_sources(order[first])
+    # farthest cell of each piece from its seed = one end
+    ends = []
+    bounds = np.r_[first, N]
+    for k in range(len(ul)):
+        idx = order[bounds[k] : bounds[k + 1]]
+        ends.append(idx[np.argmax(d1[idx])])
+    d2 = from_sources(np.array(ends, np.int64))
+    res = grid.resolution
+    xy = _world(grid, rr, cc)
+    pieces = []
+    for k in range(len(ul)):
+        idx = order[bounds[k] : bounds[k + 1]]
+        s = d2[idx] * res
+        b = np.floor(s / BIN_M).astype(np.int64)
+        nb = int(b.max()) + 1
+        cnt = np.bincount(b, minlength=nb)
+        ok = cnt > 0
+        cx = np.bincount(b, weights=xy[idx, 0], minlength=nb)[ok] / cnt[ok]
+        cy = np.bincount(b, weights=xy[idx, 1], minlength=nb)[ok] / cnt[ok]
+        line = np.c_[cx, cy]
+        # extend the ends to the extreme cells (bin means sit ~BIN_M/2 inside)
+        e0, e1 = xy[idx[np.argmin(s)]], xy[idx[np.argmax(s)]]
+        line = np.vstack([e0, line, e1]) if len(line) >= 2 else np.vstack([e0, e1])
+        length = float(_arclen(line)[-1])
+        area = len(idx) * res * res
+        pieces.append({
+            "label": int(ul[k]), "rows": rr[idx], "cols": cc[idx], "line": line,
+            "length": max(length, res), "area": area, "width": area / max(length, res),
+        })
+    return lab, pieces
+
+
+# =========================================================================== crossings
+def _oriented(p: dict):
+    """(centre (2,), unit direction (2,)) of a piece from its end points."""
+    a, b = p["line"][0], p["line"][-1]
+    d = b - a
+    n = np.hypot(*d)
+    return (a + b) / 2.0, (d / n if n > 0 else np.array([1.0, 0.0]))
+
+
+def find_crossings(pieces: list[dict], cfg) -> tuple[list[Polygon], set[int]]:
+    """Groups of parallel wide stripes -> crossing rectangles; returns (polygons, piece indices used)."""
+    cand = [i for i, p in enumerate(pieces) if p["width"] >= cfg.stripe_min_width and 1.2 <= p["length"] <= 5.0]
+    if len(cand) < cfg.min_stripes:
+        return [], set()
+    info = {i: _oriented(pieces[i]) for i in cand}
+    parent = {i: i for i in cand}
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    cos_tol = math.cos(math.radians(15.0))
+    for a in range(len(cand)):
+        for b in range(a + 1, len(cand)):
+            i, j = cand[a], cand[b]
+            (ci, di), (cj, dj) = info[i], info[j]
+            if abs(float(di @ dj)) < cos_tol:
+                continue
+            off = cj - ci
+            along = abs(float(off @ di))
+            across = abs(float(off[0] * di[1] - off[1] * di[0]))
+            if along < 1.5 and 0.5 <= across <= 2.0:
+                parent[root(i)] = root(j)
+    groups: dict[int, list[int]] = {}
+    for i in cand:
+        groups.setdefault(root(i), []).append(i)
+    polys, used = [], set()
+    for members in groups.values():
+        if len(members) < cfg.min_stripes:
+            continue
+        pts = np.vstack([np.c_[pieces[i]["line"]] for i in members] + [_stripe_corners(pieces[i]) for i in members])
+        rect = cv2.minAreaRect(pts.astype(np.float32))
+        box = cv2.boxPoints(rect).astype(float)
+        poly = Polygon(box)
+        if poly.is_valid and poly.area > 1.0:
+            polys.append(poly)
+            used.update(members)
+    return polys, used
+
+
+def _stripe_corners(p: dict) -> np.ndarray:
+    c, d = _oriented(p)
+    n = np.array([-d[1], d[0]])
+    h = p["width"] / 2.0
+    a, b = p["line"][0], p["line"][-1]
+    return np.vstack([a + h * n, a - h * n, b + h * n, b - h * n])
+
+
+# =========================================================================== linking
+def _end_tangent(line: np.ndarray, at_end: bool, reach: float = 1.5) -> np.ndarray:
+    """Unit tangent pointing out of the line at its last (``at_end``) or first point."""
+    p = line if at_end else line[::-1]
+    s = _arclen(p[::-1])  # distance from the end backwards
+    k = int(np.searchsorted(s, min(reach, s[-1] * 0.6)))
+    k = min(max(k, 1), len(p) - 1)
+    d = p[-1] - p[-1 - k]
+    n = np.hypot(*d)
+    return d / n if n > 0 else np.array([1.0, 0.0])
+
+
+def link_pieces(lines: list[np.ndarray], cfg, obstacles=()) -> list[list[tuple[int, bool]]]:
+    """Chains of pieces: each a list of (piece index, reversed?) in order along the line.
+
+    No link crosses one of ``obstacles`` (polygons: pedestrian crossings -- lines end at
+    junctions, they do not continue across them)."""
+    import shapely
+    from scipy.spatial import cKDTree
+
+    obst = shapely.STRtree(list(obstacles)) if len(obstacles) else None
+
+    n = len(lines)
+    if n == 0:
+        return []
+    ends = np.array([[l[0], l[-1]] for l in lines]).reshape(-1, 2)  # end 2i = start of i, 2i+1 = end of i
+    tang = np.array([[_end_tangent(l, False), _end_tangent(l, True)] for l in lines]).reshape(-1, 2)
+    tree = cKDTree(ends)
+    pairs = tree.query_pairs(cfg.link_gap, output_type="ndarray")
+    cos_max = math.cos(math.radians(cfg.link_angle_deg))
+    cands = []
+    for a, b in pairs:
+        if a // 2 == b // 2:
+            continue
+        v = ends[b] - ends[a]
+        g = float(np.hypot(*v))
+        ta, tb = tang[a], tang[b]
+        if g < 1e-6:
+            if float(ta @ -tb) > cos_max:
+                cands.append((0.0, a, b))
+            continue
+        u = v / g
+        if float(ta @ u) < cos_max or float(tb @ -u) < cos_max:
+            continue
+        # arc consistency: the chord bisects the end tangents
+        mid = ta - tb
+        mid /= max(np.hypot(*mid), 1e-12)
+        miss = g * abs(float(u[0] * mid[1] - u[1] * mid[0]))
+        turn = math.degrees(math.acos(float(np.clip(ta @ -tb, -1.0, 1.0))))
+        if miss > cfg.link_lateral + 0.01 * g or turn > math.degrees(g / 25.0) + 6.0:
+            continue
+        if obst is not None and len(obst.query(LineString([ends[a], ends[b]]), predicate="intersects")):
+            continue
+        cands.append((miss + 0.02 * g, a, b))
+    cands.sort()
+    used = np.zeros(2 * n, bool)
+    parent = list(range(n))
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    nxt = {}
+    for _, a, b in cands:
+        if used[a] or used[b] or root(a // 2) == root(b // 2):
+            continue
+        used[a] = used[b] = True
+        parent[root(a // 2)] = root(b // 2)
+        nxt[a] = b
+        nxt[b] = a
+    chains, seen = [], np.zeros(n, bool)
+    for i in range(n):
+        if seen[i]:
+            continue
+        # walk to one free end of this chain
+        e = 2 * i
+        guard = 0
+        while e in nxt and guard <= 2 * n:
+            o = nxt[e]
+            e = o ^ 1  # the other end of the neighbouring piece
+            guard += 1
+        # e is a free end: start there, walking forward
+        chain = []
+        cur = e
+        while True:
+            p = cur // 2
+            if seen[p]:
+                break
+            seen[p] = True
+            rev = cur % 2 == 1  # entering at its end -> reversed
+            chain.append((p, rev))
+            out = cur ^ 1
+            if out not in nxt:
+                break
+            cur = nxt[out]
+        chains.append(chain)
+    return chains
+
+
+# =========================================================================== road surface
+def _disk(radius_cells: float) -> np.ndarray:
+    k = max(1, int(round(radius_cells)))
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
+
+
+def road_like(d: dict, paint: np.ndarray, path_cells: np.ndarray, cfg) -> tuple[np.ndarray, dict]:
+    """Cells that look like road surface (bool): grey, darker than an Otsu threshold
+    of the clip's paint-free ground (bounded by the asphalt grey on the driven path), or paint."""
+    seen = d["seen"] > 0
+    bg, ch = d["bg"], d["chroma"]
+    grey = seen & (ch < cfg.road_chroma)
+    vals = bg[grey]
+    if len(vals) < 100:
+        return np.zeros(seen.shape, bool), {"road_threshold": None}
+    th, _ = cv2.threshold(vals.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    info = {}
+    pc = _inside(path_cells, seen.shape)
+    path_vals = bg[pc[:, 1], pc[:, 0]][seen[pc[:, 1], pc[:, 0]]] if len(pc) else np.zeros(0)
+    if len(path_vals) > 20:
+        asphalt = float(np.median(path_vals))
+        th = float(np.clip(th, asphalt * 1.12, asphalt * 1.8))
+        info["asphalt_grey"] = round(asphalt, 1)
+    info["road_threshold"] = round(float(th), 1)
+    return (grey & (bg < th)) | (paint & seen), info
+
+
+def _inside(cells: np.ndarray, shape) -> np.ndarray:
+    H, W = shape
+    pc = np.round(cells).astype(int).reshape(-1, 2)
+    ok = (pc[:, 0] >= 0) & (pc[:, 0] < W) & (pc[:, 1] >= 0) & (pc[:, 1] < H)
+    return pc[ok]
+
+
+def edge_bands(r0: np.ndarray, grid, lines: list[np.ndarray], cfg) -> tuple[list[Polygon], list[dict]]:
+    """Areas beyond the road's outermost solid lines that cannot be road.
+
+    A solid line is an edge line when the road-like cells continue on one side of it
+    (>= 70 % of stations at 1.5-3.5 m) and not on the other (<= 50 %).  Its shoulder
+    width is the median distance from the line to the first non-road cell on the outer
+    side; everything from ``shoulder + 0.3 m`` to ``+ 8 m`` beyond the line (its ends
+    trimmed by 6 m, where junction corners begin) is excluded from the road, which cuts
+    off shadows on the sidewalk that look like asphalt."""
+    bands, info = [], []
+    for line in lines:
+        q = resample_polyline(line, 1.0)
+        if len(q) < 8:
+            continue
+        t = np.gradient(q, axis=0)
+        t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
+        n = np.c_[-t[:, 1], t[:, 0]]  # left normal
+        frac = {}
+        for side in (1, -1):
+            ok = np.ones(len(q), bool)
+            for off in (1.5, 2.5, 3.5):
+                ok &= _sample_mask(r0, grid, q + side * off * n)
+            frac[side] = float(ok.mean())
+        side = 1 if frac[-1] >= 0.7 and frac[1] <= 0.5 else (-1 if frac[1] >= 0.7 and frac[-1] <= 0.5 else 0)
+        if side == 0:
+            continue
+        offs = np.arange(0.1, cfg.shoulder_max + 1e-9, 0.1)
+        first = np.full(len(q), np.nan)
+        for k in range(len(offs) - 1, -1, -1):
+            road_here = _sample_mask(r0, grid, q + side * offs[k] * n)
+            first[~road_here] = offs[k]
+        w = first[np.isfinite(first)]
+        if len(w) < 0.3 * len(q):
+            continue
+        shoulder = float(np.median(w))
+        L = LineString(line)
+        trim = 6.0
+        if L.length <= 2 * trim + 2.0:
+            continue
+        from shapely.ops import substring
+
+        core = substring(L, trim, L.length - trim)
+        d1, d2 = shoulder + 0.3, shoulder + 8.3
+        outer = core.buffer(side * d2, single_sided=True)
+        inner = core.buffer(side * d1, single_sided=True)
+        band = outer.difference(inner)
+        if not band.is_empty:
+            bands.append(band)
+            info.append({"side": "left" if side > 0 else "right", "shoulder_m": round(shoulder, 3)})
+    return bands, info
+
+
+def _fill_polys(shape, grid, polys) -> np.ndarray:
+    out = np.zeros(shape, np.uint8)
+    for poly in polys:
+        for p in getattr(poly, "geoms", [poly]):
+            if p.is_empty or p.geom_type != "Polygon":
+                continue
+            ext = np.round(_cells(grid, np.asarray(p.exterior.coords)) * 16).astype(np.int32)
+            cv2.fillPoly(out, [ext.reshape(-1, 1, 2)], 1, cv2.LINE_8, 4)
+    return out > 0
+
+
+def road_mask(r0: np.ndarray, forbidden: np.ndarray, path_cells: np.ndarray, cfg, res: float) -> np.ndarray:
+    """The road surface (uint8 0/1): road-like cells minus the forbidden bands, the pieces
+    touching the driven path, small holes (stripes, vehicles) filled, opened by ``road_open``."""
+    pc = _inside(path_cells, r0.shape)
+    if len(pc) == 0:
+        return np.zeros(r0.shape, np.uint8)
+    road = (r0 & ~forbidden).astype(np.uint8)
+    road = cv2.morphologyEx(road, cv2.MORPH_CLOSE, _disk(0.3 / res))
+    n, lab = cv2.connectedComponents(road, connectivity=4)
+    seeds = np.unique(lab[pc[:, 1], pc[:, 0]])
+    road = np.isin(lab, seeds[seeds > 0]).astype(np.uint8)
+    # fill holes (stripes, vehicles, paint) smaller than 30 m^2
+    inv = (1 - road).astype(np.uint8)
+    nh, hl, st, _ = cv2.connectedComponentsWithStats(inv, connectivity=4)
+    small = np.zeros(nh, bool)
+    small[1:] = st[1:, cv2.CC_STAT_AREA] * res * res < 30.0
+    border = np.unique(np.r_[hl[0], hl[-1], hl[:, 0], hl[:, -1]])
+    small[border] = False
+    road = road | small[hl].astype(np.uint8)
+    road = cv2.morphologyEx(road, cv2.MORPH_OPEN, _disk(cfg.road_open / res))
+    n, lab = cv2.connectedComponents(road, connectivity=8)
+    seeds = np.unique(lab[pc[:, 1], pc[:, 0]])
+    return np.isin(lab, seeds[seeds > 0]).astype(np.uint8)
+
+
+def boundaries_from_road(road: np.ndarray, seen: np.ndarray, grid, cfg) -> list[np.ndarray]:
+    """Outline pieces of the road where the outside was seen too (world polylines)."""
+    res = grid.resolution
+    contours, hier = cv2.findContours(road, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if hier is None:
+        return []
+    H, W = road.shape
+    # outside cells within 0.4 m of the outline must have been seen
+    k = max(1, int(round(0.4 / res)))
+    unseen_near = cv2.dilate((~seen).astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_RECT, (2 * k + 1, 2 * k + 1))) > 0
+    out = []
+    for i, c in enumerate(contours):
+        is_hole = hier[0][i][3] != -1
+        pts = c[:, 0, :]
+        if is_hole and cv2.contourArea(c) * res * res < 30.0:
+            continue
+        if len(pts) < 4:
+            continue
+        good = ~unseen_near[np.clip(pts[:, 1], 0, H - 1), np.clip(pts[:, 0], 0, W - 1)]
+        good &= (pts[:, 0] > 0) & (pts[:, 0] < W - 1) & (pts[:, 1] > 0) & (pts[:, 1] < H - 1)
+        if not good.any():
+            continue
+        runs = _runs(good)
+        if good.all():  # a closed outline seen all round (an island): cut it open once
+            runs = [(0, len(pts))]
+        elif len(runs) > 1 and runs[0][0] == 0 and runs[-1][1] == len(pts):
+            a0, a1 = runs.pop()
+            b0, b1 = runs.pop(0)
+            runs.append((a0, b1 + len(pts)))
+        for a, b in runs:
+            idx = np.arange(a, b) % len(pts)
+            seg = pts[idx]
+            if len(seg) * res < cfg.min_boundary_length * 0.7:
+                continue
+            out.append(_world(grid, seg[:, 1].astype(float), seg[:, 0].astype(float)))
+    return out
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    m = np.r_[False, mask, False].astype(np.int8)
+    d = np.diff(m)
+    return list(zip(np.nonzero(d == 1)[0].tolist(), np.nonzero(d == -1)[0].tolist()))
+
+
+# =========================================================================== dividers
+def _chain_polyline(chain, lines) -> tuple[np.ndarray, float]:
+    parts, painted = [], 0.0
+    for p, rev in chain:
+        l = lines[p][::-1] if rev else lines[p]
+        parts.append(l)
+        painted += float(_arclen(l)[-1])
+    return np.vstack(parts), painted
+
+
+def _sample_mask(mask: np.ndarray, grid, xy: np.ndarray) -> np.ndarray:
+    cr = np.round(_cells(grid, xy)).astype(int)
+    H, W = mask.shape
+    ok = (cr[:, 0] >= 0) & (cr[:, 0] < W) & (cr[:, 1] >= 0) & (cr[:, 1] < H)
+    out = np.zeros(len(xy), bool)
+    out[ok] = mask[cr[ok, 1], cr[ok, 0]] > 0
+    return out
+
+
+def _both_sides(mask: np.ndarray, grid, line: np.ndarray, off: float) -> float:
+    """Fraction of points of ``line`` with ``mask`` set at +-``off`` m on both sides."""
+    q = resample_polyline(line, 0.5)
+    if len(q) < 2:
+        return 0.0
+    t = np.gradient(q, axis=0)
+    t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
+    n = np.c_[-t[:, 1], t[:, 0]]
+    a = _sample_mask(mask, grid, q + off * n)
+    b = _sample_mask(mask, grid, q - off * n)
+    return float(np.mean(a & b))
+
+
+def _merge_doubles(items: list[dict], cfg) -> list[dict]:
+    """Merge chains running parallel within ``double_max_sep`` into one double line
+    (the longer one moves halfway towards the shorter where they run side by side)."""
+    import shapely
+
+    items = sorted(items, key=lambda it: -it["length"])
+    out: list[dict] = []
+    sep = cfg.double_max_sep
+    for it in items:
+        q = shapely.points(resample_polyline(it["line"], 0.5))
+        il = LineString(it["line"])
+        ib = il.buffer(sep).bounds
+        for o in out:
+            ob = o["bounds"]
+            if ob[0] > ib[2] or ob[2] < ib[0] or ob[1] > ib[3] or ob[3] < ib[1]:
+                continue
+            dists = shapely.distance(q, LineString(o["line"]))
+            near = dists <= sep
+            if near.mean() < 0.6 or np.median(dists[near]) < 0.08:
+                continue
+            pts = shapely.points(o["line"])
+            sel = shapely.distance(pts, il) <= sep
+            if sel.any():
+                proj = shapely.line_interpolate_point(il, shapely.line_locate_point(il, pts[sel]))
+                o["line"] = o["line"].copy()
+                o["line"][sel] = (o["line"][sel] + shapely.get_coordinates(proj)) / 2.0
+            o["double"] = True
+            o["yellow_votes"] += it["yellow_votes"]
+            o["paint_votes"] += it["paint_votes"]
+            break
+        else:
+            it["bounds"] = il.buffer(sep).bounds
+            out.append(it)
+    return out
+
+
+# =========================================================================== main
+def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
+    """Elements (dividers, ped_crossings, boundaries) of an evidence grid; plus stats."""
+    g = grid.grid()
+    res = g.resolution
+    d = grid.dense(cfg.min_visits)
+    seen = d["seen"] > 0
+    paint = seen & (d["paint"] >= int(round(255 * cfg.paint_ratio)))
+    stats: dict = {"paint_m2": round(float(paint.sum()) * res * res, 1)}
+    lab, pieces = paint_pieces(paint, g, max(2, int(round(cfg.min_piece_length * 0.1 / (res * res)))))
+    pieces = [p for p in pieces if p["length"] >= cfg.min_piece_length]
+    stats["pieces"] = len(pieces)
+    crossings, used = find_crossings(pieces, cfg)
+    line_pieces = [p for i, p in enumerate(pieces) if i not in used]
+    # path cells (for the road surface)
+    P = poses[np.all(np.isfinite(poses), axis=1)]
+    path = resample_polyline(P[:, :2], 0.5) if len(P) >= 2 else P[:, :2]
+    path_cells = _cells(g, path)
+
+    # ------------------------------------------------------------ dividers
+    lines = [p["line"] for p in line_pieces]
+    chains = link_pieces(lines, cfg, [c.buffer(0.5) for c in crossings])
+    yellow_map = d["yellow"].astype(np.float32) / 255.0
+    items = []
+    for ch in chains:
+        line, painted = _chain_polyline(ch, lines)
+        L = float(_arclen(line)[-1])
+        if L <= 0:
+            continue
+        rows = np.concatenate([line_pieces[p]["rows"] for p, _ in ch])
+        cols = np.concatenate([line_pieces[p]["cols"] for p, _ in ch])
+        width = float(np.sum([line_pieces[p]["area"] for p, _ in ch]) / max(painted, res))
+        items.append({
+            "line": line, "length": L, "painted": painted, "width": width,
+            "support": float(d["paint"][rows, cols].mean() / 255.0),
+            "yellow_votes": float(yellow_map[rows, cols].sum()), "paint_votes": float(len(rows)),
+            "double": width >= cfg.double_min_width and painted >= 5.0, "pieces": len(ch),
+        })
+    items = _merge_doubles(items, cfg)
+    r0, rinfo = road_like(d, paint, path_cells, cfg)
+    stats.update(rinfo)
+    solid_lines = [it["line"] for it in items
+                   if it["painted"] >= 5.0 and it["painted"] / it["length"] >= cfg.solid_coverage]
+    bands, binfo = edge_bands(r0, g, solid_lines, cfg)
+    stats["edge_lines"] = binfo
+    road = road_mask(r0, _fill_polys(r0.shape, g, bands), path_cells, cfg, res)
+    stats["road_m2"] = round(float(road.sum()) * res * res, 1)
+    road_wide = cv2.dilate(road, _disk(0.2 / res))
+    elements: list[tuple[str, object, dict, float]] = []
+    n_off_road = 0
+    for it in items:
+        if it["length"] < cfg.min_divider_length:
+            continue
+        if _both_sides(road_wide, g, it["line"], 0.45) < 0.5:
+            n_off_road += 1
+            import os
+            if os.environ.get("BDDMAP_DEBUG_OFFROAD"):
+                print("off-road", round(it["length"], 1), np.round(it["line"][[0, -1]], 1).tolist(), round(_both_sides(road_wide, g, it["line"], 0.45), 2))
+            continue
+        cov = it["painted"] / it["length"]
+        style = "double" if it["double"] else ("solid" if cov >= cfg.solid_coverage else "dashed")
+        yel = it["yellow_votes"] / max(it["paint_votes"], 1.0)
+        line = smooth_polyline(it["line"], cfg.smooth_sigma, cfg.vertex_spacing)
+        attrs = {"style": style, "color": "yellow" if yel >= 0.5 else "white", "coverage": round(cov, 3),
+                 "width": round(min(it["width"], 1.0), 3), "pieces": it["pieces"], "length_m": round(it["length"], 2)}
+        conf = _confidence(it["length"], it["support"] * (1.0 if style != "dashed" else 1.0), 12.0)
+        elements.append(("divider", LineString(line), attrs, conf))
+    stats["dividers_off_road"] = n_off_road
+
+    # ------------------------------------------------------------ crossings
+    for poly in crossings:
+        attrs = {"style": "zebra"}
+        elements.append(("ped_crossing", poly, attrs, _confidence(poly.area, 0.8, 6.0)))
+
+    # ------------------------------------------------------------ boundaries
+    for b in boundaries_from_road(road, seen, g, cfg):
+        line = smooth_polyline(b, cfg.smooth_sigma, cfg.vertex_spacing)
+        L = float(_arclen(line)[-1])
+        if L < cfg.min_boundary_length:
+            continue
+        elements.append(("boundary", LineString(line), {"style": "road_edge", "length_m": round(L, 2)}, _confidence(L, 0.8, 15.0)))
+
+    out = [Element(id=f"e{i:04d}", cls=c, geometry=geom, attributes=a, confidence=round(conf, 4))
+           for i, (c, geom, a, conf) in enumerate(elements)]
+    return out, stats
+
+
+__all__ = ["vectorize", "paint_pieces", "find_crossings", "link_pieces", "road_mask", "boundaries_from_road",
+           "smooth_polyline", "resample_polyline"]

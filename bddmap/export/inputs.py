@@ -1,0 +1,162 @@
+"""What the exporters read from a clip folder, each file validated with one clear error.
+
+* the annotation: ``annotation.json`` (a person's review) when it exists, else
+  ``elements.json`` (the automatic pre-annotation); ``source`` forces one;
+* ``pixelmap.json`` (+ the size of ``pixelmap.png``): the north-up grid of the map;
+* ``trajectory.json``: the per-frame poses (x, y, yaw) in world.
+
+Every problem raises ``InputError(message, path)`` naming the file and, where
+it is in the file, the JSON path (``$.world_from_pixelmap[1][1]``).
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..annotation import Annotation, load_annotation
+from ..clipdir import ClipDir
+from ..errors import InputError
+from ..geometry import GeoOrigin, PixelmapGrid
+from ..schemas import SCHEMA_DIR, validate
+
+SOURCES = ("auto", "annotation", "elements")
+
+
+@dataclass(frozen=True)
+class PixelmapInfo:
+    """``pixelmap.json`` of a clip, checked: its grid, clip id, geo origin and file paths."""
+
+    grid: PixelmapGrid
+    clip_id: str
+    geo_origin: GeoOrigin
+    meta_path: Path
+    image_path: Path
+    meta: dict
+
+
+def load_clip_annotation(clip: ClipDir, source: str = "auto") -> tuple[Annotation, str]:
+    """The clip's annotation and the file name it came from.
+
+    ``source``: ``auto`` = ``annotation.json`` if it exists, else ``elements.json``.
+    """
+    if source not in SOURCES:
+        raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
+    if not clip.root.is_dir():
+        raise InputError("clip folder not found", clip.root)
+    if source == "auto":
+        name = "annotation" if clip.exists("annotation") else "elements"
+        if name == "elements" and not clip.exists("elements"):
+            raise InputError("no annotation.json or elements.json in this clip folder", clip.root)
+    else:
+        name = source
+    path = clip.path(name)
+    return load_annotation(path), path.name
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    """(width, height) from a PNG header, without decoding the image."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+    except FileNotFoundError:
+        raise InputError("pixel map image not found", path) from None
+    except OSError as e:
+        raise InputError(f"cannot read pixel map image: {e.strerror}", path) from None
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        raise InputError("not a PNG file", path)
+    w, h = struct.unpack(">II", head[16:24])
+    return int(w), int(h)
+
+
+def load_pixelmap(clip: ClipDir, require_image: bool = True) -> PixelmapInfo:
+    """Read and check ``pixelmap.json``; with ``require_image`` also that ``pixelmap.png``
+    exists and has the stated size."""
+    meta_path = clip.path("pixelmap_meta")
+    meta = clip.load_json("pixelmap_meta")
+    validate("pixelmap", meta, meta_path)
+    m = np.asarray(meta["world_from_pixelmap"], dtype=float)
+    r = float(meta["resolution"])
+    expect = np.array([[r, 0.0, m[0, 2]], [0.0, -r, m[1, 2]], [0.0, 0.0, 1.0]])
+    bad = np.argwhere(~np.isclose(m, expect, rtol=1e-9, atol=1e-12))
+    if len(bad):
+        i, j = bad[0]
+        raise InputError(
+            f"$.world_from_pixelmap[{i}][{j}]: {float(m[i, j])!r} is not a north-up grid of resolution {r} "
+            f"(expected {float(expect[i, j])!r})",
+            meta_path,
+        )
+    grid = PixelmapGrid(
+        x0=float(m[0, 2]), y0=float(m[1, 2]), resolution=r, width=int(meta["width"]), height=int(meta["height"])
+    )
+    image_path = clip.path("pixelmap")
+    if require_image:
+        w, h = png_size(image_path)
+        if (w, h) != (grid.width, grid.height):
+            raise InputError(
+                f"image is {w}x{h} but {meta_path.name} says $.width x $.height = {grid.width}x{grid.height}",
+                image_path,
+            )
+    return PixelmapInfo(grid, str(meta["clip_id"]), GeoOrigin.from_json(meta["geo_origin"]), meta_path, image_path, meta)
+
+
+def check_same_clip(ann: Annotation, ann_name: str, pm: PixelmapInfo) -> None:
+    """The pixel map must belong to the annotation's clip and world frame."""
+    if pm.clip_id != ann.clip_id:
+        raise InputError(f"$.clip_id: {pm.clip_id!r} but {ann_name} is of clip {ann.clip_id!r}", pm.meta_path)
+    a, b = ann.geo_origin, pm.geo_origin
+    for key in ("latitude", "longitude", "height"):
+        if not np.isclose(getattr(a, key), getattr(b, key), rtol=0.0, atol=1e-9):
+            raise InputError(
+                f"$.geo_origin.{key}: {getattr(b, key)!r} differs from {ann_name} ({getattr(a, key)!r}): "
+                "not the same world frame",
+                pm.meta_path,
+            )
+
+
+def load_poses(clip: ClipDir, ann: Annotation | None = None, ann_name: str = "the annotation") -> np.ndarray | None:
+    """``(N, 3)`` poses (x, y, yaw) from ``trajectory.json``, or None when there is none.
+
+    With ``ann``, the trajectory must be of the same clip and world frame.
+    """
+    if not clip.exists("trajectory"):
+        return None
+    path = clip.path("trajectory")
+    d = clip.load_json("trajectory")
+    if (SCHEMA_DIR / "trajectory.schema.json").is_file():
+        validate("trajectory", d, path)
+    if not isinstance(d, dict):
+        raise InputError("$: expected an object", path)
+    if ann is not None:
+        if "clip_id" in d and d["clip_id"] != ann.clip_id:
+            raise InputError(f"$.clip_id: {d['clip_id']!r} but {ann_name} is of clip {ann.clip_id!r}", path)
+        if isinstance(d.get("geo_origin"), dict):
+            g = d["geo_origin"]
+            for key in ("latitude", "longitude"):
+                v = g.get(key)
+                if isinstance(v, (int, float)) and not np.isclose(v, getattr(ann.geo_origin, key), rtol=0.0, atol=1e-9):
+                    raise InputError(
+                        f"$.geo_origin.{key}: {v!r} differs from {ann_name} ({getattr(ann.geo_origin, key)!r}): "
+                        "not the same world frame",
+                        path,
+                    )
+    frames = d.get("frames")
+    if not isinstance(frames, dict):
+        raise InputError("$.frames: missing (expected an object of per-frame arrays x, y, yaw)", path)
+    cols = []
+    for key in ("x", "y", "yaw"):
+        v = frames.get(key)
+        if not isinstance(v, list):
+            raise InputError(f"$.frames.{key}: missing or not an array", path)
+        for i, x in enumerate(v):
+            if isinstance(x, bool) or not isinstance(x, (int, float)) or not np.isfinite(x):
+                raise InputError(f"$.frames.{key}[{i}]: {x!r} is not a finite number", path)
+        cols.append(np.asarray(v, dtype=float))
+    if not len(cols[0]) == len(cols[1]) == len(cols[2]):
+        raise InputError(
+            f"$.frames: x, y and yaw have different lengths ({len(cols[0])}, {len(cols[1])}, {len(cols[2])})", path
+        )
+    return np.stack(cols, axis=1)

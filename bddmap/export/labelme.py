@@ -1,0 +1,198 @@
+"""LabelMe 6.3.1 JSON over ``pixelmap.png``, and its lossless inverse.
+
+Convention:
+    LabelMe points are continuous image coordinates with the top-left *corner*
+    of the image at (0, 0) (its canvas paints pixel (i, j) over [i, i+1) x [j, j+1)),
+    while bddmap's pixelmap uses pixel centres (``data_spec/frames.md``).  So
+
+        labelme (x, y) = pixelmap (u + 0.5, v + 0.5),
+        world = world_from_pixelmap @ (x - 0.5, y - 0.5, 1).
+
+    Points are written at full double precision (no rounding), so
+    annotation -> LabelMe -> annotation is exact to float rounding (< 1e-6 m).
+
+    One shape per element: ``label`` = class name; ``shape_type`` = ``linestrip``
+    (divider, boundary; ``line`` is accepted on import) or ``polygon``
+    (ped_crossing; closing vertex not repeated); ``group_id`` null,
+    ``description`` "", ``flags`` {}.  bddmap's own data rides in keys LabelMe
+    keeps but does not use (``labelme/_label_file.py`` 6.3.1 stores unknown shape
+    keys in ``Shape.other_data`` and unknown top-level keys in ``other_data``, and
+    writes both back on save): per shape ``bddmap`` = {id, class_id, attributes,
+    confidence}; top level ``bddmap`` = {format, version, clip_id, geo_origin,
+    source, world_from_pixelmap, labelme_from_pixelmap}.  Shapes a person adds in
+    LabelMe have no ``bddmap`` key: they get fresh ids and confidence 1.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from shapely.geometry import LineString, Polygon
+
+from ..annotation import CLASS_ID, CLASSES, Annotation, Element
+from ..errors import InputError
+from ..geometry import GeoOrigin, PixelmapGrid, transform_points
+from ..schemas import validate
+
+FORMAT = "bddmap.labelme"
+FORMAT_VERSION = 1
+LABELME_VERSION = "6.3.1"
+OUTPUT = "labelme.json"
+IMAGE = "pixelmap.png"
+
+#: labelme (x, y, 1) from pixelmap (u, v, 1).
+LABELME_FROM_PIXELMAP = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
+
+
+def labelme_from_world(grid: PixelmapGrid) -> np.ndarray:
+    return LABELME_FROM_PIXELMAP @ grid.pixelmap_from_world()
+
+
+def world_from_labelme(grid: PixelmapGrid) -> np.ndarray:
+    return grid.world_from_pixelmap() @ np.linalg.inv(LABELME_FROM_PIXELMAP)
+
+
+def to_labelme(ann: Annotation, grid: PixelmapGrid, image_path: str = IMAGE) -> dict:
+    """The annotation as a LabelMe document over the pixel map of ``grid``."""
+    T = labelme_from_world(grid)
+    shapes = []
+    for e in ann.elements:
+        g = e.geometry
+        if isinstance(g, Polygon):
+            pts, kind = np.asarray(g.exterior.coords)[:-1], "polygon"
+        else:
+            pts, kind = np.asarray(g.coords), "linestrip"
+        shapes.append(
+            {
+                "label": e.cls,
+                "points": transform_points(T, pts).tolist(),
+                "group_id": None,
+                "description": "",
+                "shape_type": kind,
+                "flags": {},
+                "mask": None,
+                "bddmap": {
+                    "id": e.id,
+                    "class_id": e.class_id,
+                    "attributes": dict(e.attributes),
+                    "confidence": float(e.confidence),
+                },
+            }
+        )
+    return {
+        "version": LABELME_VERSION,
+        "flags": {},
+        "shapes": shapes,
+        "imagePath": image_path,
+        "imageData": None,
+        "imageHeight": grid.height,
+        "imageWidth": grid.width,
+        "bddmap": {
+            "format": FORMAT,
+            "version": FORMAT_VERSION,
+            "clip_id": ann.clip_id,
+            "geo_origin": ann.geo_origin.to_json(),
+            "source": ann.source,
+            "classes": list(CLASSES),
+            "world_from_pixelmap": grid.world_from_pixelmap().tolist(),
+            "labelme_from_pixelmap": LABELME_FROM_PIXELMAP.tolist(),
+        },
+    }
+
+
+def _next_id(used: set[str]) -> str:
+    i = 0
+    while f"e{i:04d}" in used:
+        i += 1
+    return f"e{i:04d}"
+
+
+def from_labelme(
+    obj: dict,
+    grid: PixelmapGrid,
+    clip_id: str,
+    geo_origin: GeoOrigin,
+    path=None,
+    source: str = "review",
+) -> Annotation:
+    """Elements of a LabelMe document over the pixel map ``grid`` (world frame).
+
+    Validates against ``labelme.schema.json`` and checks that the document belongs
+    to this pixel map (size, clip id, georeference); each problem is one
+    ``InputError`` naming ``path`` and the JSON path.
+    """
+    validate("labelme", obj, path)
+    if (obj["imageWidth"], obj["imageHeight"]) != (grid.width, grid.height):
+        raise InputError(
+            f"$.imageWidth x $.imageHeight: {obj['imageWidth']}x{obj['imageHeight']} but the pixel map is "
+            f"{grid.width}x{grid.height}",
+            path,
+        )
+    meta = obj.get("bddmap")
+    if isinstance(meta, dict):
+        if meta.get("clip_id") not in (None, clip_id):
+            raise InputError(f"$.bddmap.clip_id: made for clip {meta['clip_id']!r}, not {clip_id!r}", path)
+        if "world_from_pixelmap" in meta:
+            m = np.asarray(meta["world_from_pixelmap"], dtype=float)
+            if not np.allclose(m, grid.world_from_pixelmap(), rtol=0.0, atol=1e-9):
+                raise InputError("$.bddmap.world_from_pixelmap: differs from the clip's pixelmap.json", path)
+    T = world_from_labelme(grid)
+    used = {s["bddmap"]["id"] for s in obj["shapes"] if isinstance(s.get("bddmap"), dict) and "id" in s["bddmap"]}
+    seen: set[str] = set()
+    elements = []
+    for i, s in enumerate(obj["shapes"]):
+        where = f"$.shapes[{i}]"
+        cls, kind = s["label"], s["shape_type"]
+        if cls not in CLASS_ID:
+            raise InputError(f"{where}.label: {cls!r} is not one of {list(CLASSES)}", path)
+        pts = transform_points(T, np.asarray(s["points"], dtype=float))
+        if cls == "ped_crossing":
+            if kind != "polygon":
+                raise InputError(f"{where}.shape_type: a ped_crossing must be a polygon, got {kind!r}", path)
+            if len(pts) < 3:
+                raise InputError(f"{where}.points: a polygon needs at least 3 points, got {len(pts)}", path)
+            geom = Polygon(pts)
+        else:
+            if kind not in ("linestrip", "line"):
+                raise InputError(f"{where}.shape_type: a {cls} must be a linestrip, got {kind!r}", path)
+            if len(pts) < 2:
+                raise InputError(f"{where}.points: a line needs at least 2 points, got {len(pts)}", path)
+            geom = LineString(pts)
+        b = s.get("bddmap") if isinstance(s.get("bddmap"), dict) else {}
+        eid = str(b["id"]) if "id" in b else _next_id(used | seen)
+        if eid in seen:
+            raise InputError(f"{where}.bddmap.id: duplicate element id {eid!r}", path)
+        seen.add(eid)
+        elements.append(
+            Element(
+                id=eid,
+                cls=cls,
+                geometry=geom,
+                attributes=dict(b.get("attributes") or {}),
+                confidence=float(b.get("confidence", 1.0)),
+            )
+        )
+    return Annotation(clip_id=clip_id, geo_origin=geo_origin, elements=tuple(elements), source=source)
+
+
+def import_labelme(labelme_path, clip_dir, out=None, overwrite: bool = False):
+    """Read a LabelMe document of a clip's pixel map back into an annotation and save it
+    (default ``<clip>/annotation.json``, source ``review``).  Returns (path, annotation)."""
+    from pathlib import Path
+
+    from ..annotation import save_annotation
+    from ..clipdir import ClipDir
+    from ..io import read_json
+    from .inputs import load_pixelmap
+    from .output import check_free
+
+    clip = ClipDir(Path(clip_dir))
+    if not clip.root.is_dir():
+        raise InputError("clip folder not found", clip.root)
+    pm = load_pixelmap(clip, require_image=False)
+    obj = read_json(labelme_path, what="LabelMe file")
+    ann = from_labelme(obj, pm.grid, pm.clip_id, pm.geo_origin, path=labelme_path)
+    target = Path(out) if out is not None else clip.path("annotation")
+    check_free([target], overwrite)
+    record = {"stage": "import-labelme", "labelme_file": str(labelme_path), "shapes": len(ann.elements)}
+    save_annotation(target, ann, record)
+    return target, ann

@@ -1,0 +1,202 @@
+"""The ingest stage: a video and its info JSON become a clip folder with ``clip.json``.
+
+``clip.json`` (schema ``data_spec/schemas/clip.schema.json``) is the clip's
+manifest and its status: ``accepted`` or ``rejected`` with the stage, a
+machine-readable reason (``data_spec/rejections.md``), a message and the
+measured figures.  Later stages record their rejections here with
+``record_rejection`` and clear their own with ``clear_rejection``.
+
+Ingest checks what can be checked cheaply and fails with one ``InputError``
+line otherwise: the video opens and decodes to the end (every frame is
+grabbed once; a count short of the container's means a truncated or corrupt
+file), the info JSON is found, valid, and belongs to the video (same BDD id
+when the name tells it, about the same duration).
+
+Paths in ``clip.json`` are relative to the clip folder when possible, so a
+dataset folder can move as a whole; ``source_paths`` resolves them.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from .clipdir import ClipDir, file_fingerprint
+from .errors import InputError, RejectedClip
+from .info import BDD_ID, check_info_matches, find_info, read_info
+from .schemas import validate
+from .video import count_frames, probe
+
+__all__ = [
+    "IngestConfig",
+    "IngestResult",
+    "STAGE",
+    "clear_rejection",
+    "default_clip_dir",
+    "ingest",
+    "load_manifest",
+    "record_rejection",
+    "source_paths",
+]
+
+STAGE = "ingest"
+FORMAT = "bddmap.clip"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    max_missing_frames: int = 2  # decoded frames may fall this many short of the container's count ...
+    max_missing_fraction: float = 0.01  # ... plus this fraction of it; more = truncated or corrupt video
+    max_duration_mismatch_s: float = 3.0  # info endTime - startTime vs the video's duration (another clip's info?)
+
+
+@dataclass(frozen=True)
+class IngestResult:
+    clip: ClipDir
+    manifest: dict
+    skipped: bool
+
+
+def default_clip_dir(video_path: str | os.PathLike) -> Path:
+    """The clip folder of a video when none is given.
+
+    ``X/videos/<id>.mov`` -> ``X/clips/<id>/`` (the synth / BDD layout),
+    ``X/videos/<split>/<id>.mov`` -> ``X/clips/<split>/<id>/`` (BDD100K's
+    ``videos/train``), anything else ``<video's folder>/<id>/``.
+    """
+    video = Path(video_path)
+    d = video.parent
+    if d.name == "videos":
+        return d.parent / "clips" / video.stem
+    if d.parent.name == "videos":
+        return d.parent.parent / "clips" / d.name / video.stem
+    return d / video.stem
+
+
+def _rel(path: Path, root: Path) -> str:
+    try:
+        return Path(os.path.relpath(path.absolute(), root.absolute())).as_posix()
+    except ValueError:  # another drive (Windows)
+        return str(path.absolute())
+
+
+def source_paths(clip: ClipDir, manifest: dict | None = None) -> tuple[Path, Path]:
+    """(video, info) paths recorded in ``clip.json``, resolved against the clip folder."""
+    m = manifest if manifest is not None else load_manifest(clip)
+    return clip.root / m["video"], clip.root / m["info"]
+
+
+def load_manifest(clip: ClipDir) -> dict:
+    """``clip.json``, validated; ``InputError`` when missing (run ingest first) or invalid."""
+    if not clip.exists("clip"):
+        raise InputError("no clip.json: not an ingested clip folder (run `bddmap trajectory` first)", clip.root)
+    m = clip.load_json("clip")
+    validate("clip", m, clip.path("clip"))
+    return m
+
+
+def ingest(
+    video: str | os.PathLike,
+    info: str | os.PathLike | None = None,
+    clip_dir: str | os.PathLike | None = None,
+    config: IngestConfig = IngestConfig(),
+    force: bool = False,
+    quiet: bool = True,
+) -> IngestResult:
+    """Ingest ``video`` (and its info JSON, found by ``bddmap.info.find_info`` unless
+    given) into ``clip_dir`` (default ``default_clip_dir(video)``)."""
+    video = Path(video)
+    if not video.is_file():
+        raise InputError("video not found" if not video.exists() else "video expected, found a folder", video)
+    info_path = find_info(video, info)
+    clip = ClipDir(Path(clip_dir) if clip_dir is not None else default_clip_dir(video))
+    cfg = asdict(config)
+    inputs = {"video": video, "info": info_path}
+    if not force and clip.is_up_to_date("clip", STAGE, cfg, inputs):
+        m = clip.load_json("clip")
+        if source_paths(clip, m)[0].resolve() == video.resolve():
+            return IngestResult(clip, m, skipped=True)
+
+    t_start = time.perf_counter()
+    meta = probe(video)
+    decoded = count_frames(video, meta.frame_count, quiet=quiet)
+    if decoded == 0:
+        raise InputError("video is corrupt: no frame decodes", video)
+    missing = meta.frame_count - decoded
+    if meta.frame_count and missing > config.max_missing_frames + config.max_missing_fraction * meta.frame_count:
+        raise InputError(
+            f"video is truncated or corrupt: the container lists {meta.frame_count} frames, only {decoded} decode",
+            video,
+        )
+    warnings = []
+    if meta.frame_count and missing:
+        warnings.append(f"the container lists {meta.frame_count} frames, {decoded} decode")
+    inf = read_info(info_path)
+    duration = decoded / meta.fps
+    check_info_matches(inf, video.stem, duration, config.max_duration_mismatch_s)
+    start_ms = inf.reference_ms()
+    if start_ms is None:
+        raise InputError("info JSON has no startTime and no timestamped sample", info_path)
+
+    clip.ensure()
+    manifest = {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "clip_id": video.stem,
+        "bdd_id": inf.clip_id if inf.clip_id and BDD_ID.match(inf.clip_id) else None,
+        "video": _rel(video, clip.root),
+        "video_fingerprint": file_fingerprint(video),
+        "info": _rel(info_path, clip.root),
+        "codec": meta.codec,
+        "fps": meta.fps,
+        "frame_count": decoded,
+        "frame_count_container": meta.frame_count,
+        "frame_count_decoded": decoded,
+        "width": meta.width,
+        "height": meta.height,
+        "coded_width": meta.coded_width,
+        "coded_height": meta.coded_height,
+        "rotation": meta.rotation,
+        "duration": round(duration, 6),
+        "container_duration": round(meta.duration, 6),
+        "start_ms": start_ms,
+        "start_from": "startTime" if inf.start_ms is not None else "first_sample",
+        "end_ms": inf.end_ms,
+        "warnings": warnings,
+        "status": "accepted",
+        "rejection": None,
+    }
+    record = clip.make_record(STAGE, cfg, inputs)
+    validate("clip", {**manifest, "produced_by": record}, clip.path("clip"))
+    clip.save_json("clip", manifest, record)
+    clip.save_report(STAGE, {"seconds": round(time.perf_counter() - t_start, 3), "frames_decoded": decoded})
+    return IngestResult(clip, {**manifest, "produced_by": record}, skipped=False)
+
+
+def record_rejection(clip: ClipDir, rejection: RejectedClip) -> dict:
+    """Mark the clip rejected in ``clip.json`` (stage, reason, message, details); returns
+    the updated manifest.  The ingest provenance record is kept, so ingest stays up to date."""
+    m = load_manifest(clip)
+    m["status"] = "rejected"
+    m["rejection"] = {
+        "stage": rejection.stage or "unknown",
+        "reason": rejection.reason or "unknown",
+        "message": rejection.message,
+        "details": rejection.details,
+    }
+    clip.save_json("clip", m)
+    return m
+
+
+def clear_rejection(clip: ClipDir, stage: str) -> dict:
+    """Mark the clip accepted again when its rejection came from ``stage`` (that stage
+    now succeeded); a rejection by another stage stays."""
+    m = load_manifest(clip)
+    rej = m.get("rejection")
+    if rej is not None and rej.get("stage") == stage:
+        m["status"], m["rejection"] = "accepted", None
+        clip.save_json("clip", m)
+    return m

@@ -1,0 +1,77 @@
+"""One clip through the whole pipeline: ingest -> trajectory -> calibration -> pixelmap -> elements.
+
+Used by ``bddmap build-pixelmap`` (one clip) and ``bddmap build-dataset`` (many).
+Each stage skips itself when its output is up to date; ``force`` redoes them.
+A rejection is a result (recorded in ``clip.json``), not an exception.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .calibration import CalibrationConfig
+from .clipdir import ClipDir
+from .errors import RejectedClip
+from .pixelmap import PixelmapConfig
+from .trajectory import TrajectoryConfig
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    trajectory: TrajectoryConfig = TrajectoryConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
+    pixelmap: PixelmapConfig = PixelmapConfig()
+    lanes_path: Path | None = None  # per-frame lane lines from another detector (data_spec/lanes.md)
+
+
+@dataclass
+class ClipResult:
+    clip: ClipDir
+    status: str  # "accepted" | "rejected"
+    reason: str | None = None
+    message: str | None = None
+    seconds: float = 0.0
+    stages: dict = field(default_factory=dict)  # stage -> "done" | "skipped"
+    pixelmap: dict | None = None
+
+
+def _elements_stage():
+    """The pre-annotation stage, when this build has it (bddmap/elements.py)."""
+    try:
+        return importlib.import_module("bddmap.elements")
+    except ModuleNotFoundError as e:
+        if e.name != "bddmap.elements":
+            raise
+        return None
+
+
+def process_clip(video, info=None, clip_dir=None, config: PipelineConfig = PipelineConfig(),
+                 force: bool = False, quiet: bool = True) -> ClipResult:
+    """Run every stage on one clip; returns its status (InputError propagates)."""
+    from . import calibration, pixelmap, trajectory
+    from .ingest import ingest
+
+    t0 = time.perf_counter()
+    ing = ingest(video, info=info, clip_dir=clip_dir, force=force, quiet=quiet)
+    clip = ing.clip
+    res = ClipResult(clip, "accepted")
+    res.stages["ingest"] = "skipped" if ing.skipped else "done"
+    try:
+        r = trajectory.run_stage(clip, config.trajectory, force=force)
+        res.stages["trajectory"] = "skipped" if r.skipped else "done"
+        r = calibration.run_stage(clip, config.calibration, lanes_path=config.lanes_path, force=force, quiet=quiet)
+        res.stages["calibration"] = "skipped" if r.skipped else "done"
+        r = pixelmap.run_stage(clip, config.pixelmap, force=force, quiet=quiet)
+        res.stages["pixelmap"] = "skipped" if r.skipped else "done"
+        res.pixelmap = r.meta
+        elements = _elements_stage()
+        if elements is not None:
+            r = elements.run_stage(clip, force=force, quiet=quiet)
+            res.stages["elements"] = "skipped" if r.skipped else "done"
+    except RejectedClip as rej:
+        res.status, res.reason, res.message = "rejected", rej.reason, rej.message
+    res.seconds = time.perf_counter() - t0
+    return res

@@ -1,0 +1,96 @@
+"""The configuration of one synthetic clip (``bddmap synth``).
+
+Every field has a default that makes a BDD100K-like clip (40 s, 1280x720, 30 fps).
+Fields set to ``None`` are drawn from the seed, so ``SynthConfig(seed=n)`` gives a
+different but reproducible clip for every ``n``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+from ..errors import BddmapError
+
+SCENARIOS = ("straight", "curve", "intersection", "mixed")
+ENCODERS = ("auto", "libx264", "mp4v")
+FPS = 30  # BDD100K videos are 30 fps; not configurable
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    seed: int = 0  # master seed; every random choice of the clip derives from it
+    duration: float = 40.0  # clip length in seconds (BDD100K clips are 40 s)
+    width: int = 1280  # frame width (px), even
+    height: int = 720  # frame height (px), even
+    scenario: str = "mixed"  # straight | curve | intersection | mixed
+    roll_deg: float = 0.0  # camera mount roll (deg); positive lowers the camera's right side
+    gps_sigma: float = 2.5  # std (m) per axis (east, north) of the GPS position error
+    gps_tau: float = 30.0  # correlation time (s) of the first-order Gauss-Markov GPS error
+    course_freeze: bool = True  # GPS course keeps its last value while the car is stopped
+    quirk_repeat: bool = False  # a few fixes repeat the previous fix (stale position)
+    quirk_dropout: bool = False  # a gap of 3-6 s without fixes
+    vehicles: int | None = None  # other vehicles (moving occluders); None: 0-4 from the seed
+    stops: bool | None = None  # the ego stops once during the clip; None: from seed and scenario
+    lane_changes: bool | None = None  # the ego changes lanes; None: from the seed (needs 2+ lanes)
+    shadows: bool = True  # static shadows (trees, buildings) on the ground
+    hood_frac: float | None = None  # hood height as a fraction of the frame height; None: 0-0.15
+    sensor_noise: float = 2.5  # std of the per-pixel sensor noise (8-bit levels)
+    encoder: str = "auto"  # auto (libx264, else OpenCV mp4v) | libx264 | mp4v
+    preset: str = "veryfast"  # libx264 preset
+    crf: int = 23  # libx264 constant rate factor (quality)
+
+    def check(self) -> "SynthConfig":
+        """Raise ``BddmapError`` naming the first unusable field."""
+        probs = []
+        if not isinstance(self.seed, int) or self.seed < 0:
+            probs.append(f"seed must be a non-negative integer, got {self.seed!r}")
+        if not (isinstance(self.duration, (int, float)) and math.isfinite(self.duration) and 0 < self.duration <= 3600):
+            probs.append(f"duration must be in (0, 3600] s, got {self.duration!r}")
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 16 or v > 8192 or v % 2:
+                probs.append(f"{name} must be an even integer in [16, 8192], got {v!r}")
+        if self.scenario not in SCENARIOS:
+            probs.append(f"scenario must be one of {', '.join(SCENARIOS)}, got {self.scenario!r}")
+        if not (math.isfinite(self.roll_deg) and abs(self.roll_deg) <= 10):
+            probs.append(f"roll_deg must be within +-10 deg, got {self.roll_deg!r}")
+        if not (math.isfinite(self.gps_sigma) and 0 <= self.gps_sigma <= 100):
+            probs.append(f"gps_sigma must be in [0, 100] m, got {self.gps_sigma!r}")
+        if not (math.isfinite(self.gps_tau) and 0 < self.gps_tau <= 3600):
+            probs.append(f"gps_tau must be in (0, 3600] s, got {self.gps_tau!r}")
+        if self.vehicles is not None and (not isinstance(self.vehicles, int) or not 0 <= self.vehicles <= 20):
+            probs.append(f"vehicles must be an integer in [0, 20], got {self.vehicles!r}")
+        if self.hood_frac is not None and not (0 <= self.hood_frac <= 0.3):
+            probs.append(f"hood_frac must be in [0, 0.3], got {self.hood_frac!r}")
+        if not (math.isfinite(self.sensor_noise) and 0 <= self.sensor_noise <= 20):
+            probs.append(f"sensor_noise must be in [0, 20], got {self.sensor_noise!r}")
+        if self.encoder not in ENCODERS:
+            probs.append(f"encoder must be one of {', '.join(ENCODERS)}, got {self.encoder!r}")
+        if not (isinstance(self.crf, int) and 0 <= self.crf <= 51):
+            probs.append(f"crf must be an integer in [0, 51], got {self.crf!r}")
+        if probs:
+            raise BddmapError("invalid synth config: " + probs[0])
+        return self
+
+    @property
+    def n_frames(self) -> int:
+        return max(1, int(round(self.duration * FPS)))
+
+    @property
+    def focal(self) -> float:
+        """Focal length (px): 700 px at 1280 px width, scaled with the width."""
+        return 700.0 * self.width / 1280.0
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> "SynthConfig":
+        """Build from a dict; unknown keys are refused (not silently ignored)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise BddmapError(f"invalid synth config: unknown key {unknown[0]!r}")
+        return cls(**d).check()

@@ -1,0 +1,88 @@
+"""H.264 video out (PyAV ``libx264``, yuv420p, ``.mov``), OpenCV ``mp4v`` as the fallback.
+
+x264 runs with a fixed thread count so the same frames give the same bytes on any
+machine.  OpenCV's ``VideoCapture`` reads the result back with the right frame
+count and frame rate.
+"""
+
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+
+from ..errors import BddmapError
+
+X264_THREADS = 4
+
+
+def libx264_available() -> bool:
+    try:
+        import av
+
+        return "libx264" in av.codecs_available
+    except ImportError:  # pragma: no cover - av is a dependency
+        return False
+
+
+class VideoWriter:
+    """Write BGR uint8 frames of one size at ``fps`` to ``path`` (use as a context manager)."""
+
+    def __init__(self, path: str | os.PathLike, width: int, height: int, fps: int, encoder: str = "auto", preset: str = "veryfast", crf: int = 23):
+        self.path = str(path)
+        self.size = (int(width), int(height))
+        if encoder == "auto":
+            encoder = "libx264" if libx264_available() else "mp4v"
+        self.encoder = encoder
+        self.frames = 0
+        if encoder == "libx264":
+            import av
+
+            if not libx264_available():
+                raise BddmapError("libx264 is not available in PyAV; use encoder 'mp4v'")
+            self._container = av.open(self.path, mode="w", format="mov")
+            st = self._container.add_stream("libx264", rate=fps)
+            st.width, st.height = self.size
+            st.pix_fmt = "yuv420p"
+            st.options = {"preset": preset, "crf": str(int(crf))}
+            st.codec_context.thread_count = X264_THREADS
+            self._stream = st
+        elif encoder == "mp4v":
+            self._cv = cv2.VideoWriter(self.path, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), self.size)
+            if not self._cv.isOpened():
+                raise BddmapError("OpenCV could not open an mp4v writer", self.path)
+        else:
+            raise BddmapError(f"unknown encoder {encoder!r}")
+
+    def write(self, bgr: np.ndarray) -> None:
+        if bgr.shape[1::-1] != self.size:
+            raise ValueError(f"frame size {bgr.shape[1::-1]} != video size {self.size}")
+        if self.encoder == "libx264":
+            import av
+
+            yuv = cv2.cvtColor(bgr, cv2.COLOR_BGR2YUV_I420)
+            frame = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
+            frame.pts = self.frames
+            for pkt in self._stream.encode(frame):
+                self._container.mux(pkt)
+        else:
+            self._cv.write(bgr)
+        self.frames += 1
+
+    def close(self) -> None:
+        if self.encoder == "libx264":
+            if self._container is not None:
+                for pkt in self._stream.encode():
+                    self._container.mux(pkt)
+                self._container.close()
+                self._container = None
+        else:
+            self._cv.release()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False

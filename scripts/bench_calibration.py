@@ -1,0 +1,243 @@
+#!/usr/bin/env python
+"""Benchmark of the calibration stage on synthetic clips with known cameras.
+
+For ``--n`` synthetic clips (seeds ``--seed0``..., scenarios straight / curve /
+intersection / mixed in turn, default noise) it runs ingest + trajectory, then
+``bddmap.calibration.calibrate`` with the built-in lane detector, and prints per
+clip the true and estimated yaw, pitch and camera height with their errors, the
+key frames, and the calibration time against the time to decode the whole clip
+(``bddmap.video.VideoReader``, every frame, as the pixel-map stage does; both
+the best of ``--repeat`` runs, in the same process, imports warmed up).
+
+The synthetic lane widths are drawn in 3.0-3.7 m while the height comes from a
+3.6 m prior, so the height error is shown twice: with the 3.6 m prior as is
+(``h err``), and as it would be for a true lane width of 3.6 m (``h err@3.6``:
+the estimate scaled by true width / 3.6, exactly what calibrating with the true
+width as the prior gives, since h = prior / BEV width at height 1).
+
+Targets: yaw and pitch median |error| <= 0.3 deg, 90th percentile <= 0.6 deg;
+height error <= 5 % (at a true 3.6 m lane); calibration <= 20 % of decode time.
+
+    .venv/bin/python scripts/bench_calibration.py --n 12 --size 640x360 --duration 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bddmap.calibration import CalibrationConfig, calibrate  # noqa: E402
+from bddmap.clipdir import ClipDir  # noqa: E402
+from bddmap.errors import RejectedClip  # noqa: E402
+from bddmap.ingest import ingest  # noqa: E402
+from bddmap.synth import SCENARIOS, SynthConfig, generate  # noqa: E402
+from bddmap.trajectory import run_stage as run_trajectory  # noqa: E402
+from bddmap.video import VideoReader  # noqa: E402
+
+TARGETS = {"median_deg": 0.3, "p90_deg": 0.6, "height_pct": 5.0, "time_ratio": 0.20}
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    w, h = (int(t) for t in text.lower().split("x"))
+    return w, h
+
+
+def make_clip(cache: Path, seed: int, scenario: str, size, duration: float):
+    """Generate (or reuse from the cache) one synthetic clip; returns the SynthResult-like paths."""
+    d = cache / f"s{seed}-{scenario}-{size[0]}x{size[1]}-{duration:g}s"
+    done = d / "done.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    if d.exists():
+        shutil.rmtree(d)
+    cfg = SynthConfig(seed=seed, duration=duration, width=size[0], height=size[1], scenario=scenario)
+    r = generate(d, cfg, overwrite=True)
+    rec = {"video": str(r.video), "info": str(r.info), "camera": str(r.camera), "synth": str(r.synth), "clip_id": r.clip_id}
+    done.write_text(json.dumps(rec))
+    return rec
+
+
+def decode_seconds(video: str) -> tuple[float, float]:
+    """(wall, CPU) seconds to read every frame with VideoReader (OpenCV, its own threads)."""
+    t, c = time.perf_counter(), time.process_time()
+    with VideoReader(video) as r:
+        for _ in r.iter_frames():
+            pass
+    return time.perf_counter() - t, time.process_time() - c
+
+
+def true_lane_width(synth_json: dict) -> float:
+    for road in synth_json["world"]["roads"]:
+        if road["name"] == "spine":
+            return float(road["lane_width"])
+    return float("nan")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=12, help="number of clips (default 12)")
+    ap.add_argument("--size", type=parse_size, default=(640, 360), help="frame size WxH (default 640x360)")
+    ap.add_argument("--duration", type=float, default=20.0, help="clip length in seconds (default 20)")
+    ap.add_argument("--seed0", type=int, default=0, help="first seed (default 0)")
+    ap.add_argument("--repeat", type=int, default=3, help="timing runs per clip; the best counts (default 2)")
+    ap.add_argument("--cache", type=Path, help="folder that keeps the generated clips between runs (default: a temp folder)")
+    ap.add_argument("--json", type=Path, help="also write the results here")
+    args = ap.parse_args(argv)
+
+    tmp = None
+    cache = args.cache
+    if cache is None:
+        tmp = tempfile.TemporaryDirectory(prefix="bench_calibration_")
+        cache = Path(tmp.name)
+    cache.mkdir(parents=True, exist_ok=True)
+    rows = []
+    t_all = time.perf_counter()
+    try:
+        for k in range(args.n):
+            seed = args.seed0 + k
+            scenario = SCENARIOS[k % len(SCENARIOS)]
+            t0 = time.perf_counter()
+            rec = make_clip(cache, seed, scenario, args.size, args.duration)
+            t_gen = time.perf_counter() - t0
+            clip = ClipDir(Path(rec["video"]).parents[1] / "clips" / rec["clip_id"])
+            ing = ingest(rec["video"], info=rec["info"], clip_dir=clip.root)
+            cam = json.loads(Path(rec["camera"]).read_text())
+            synth = json.loads(Path(rec["synth"]).read_text())
+            row = {
+                "seed": seed, "scenario": scenario, "clip_id": rec["clip_id"],
+                "yaw_true": cam["yaw_deg"], "pitch_true": cam["pitch_deg"], "h_true": cam["camera_height"],
+                "lane_width_true": true_lane_width(synth), "generate_s": round(t_gen, 2),
+            }
+            try:
+                traj = run_trajectory(ing.clip).trajectory
+            except RejectedClip as r:
+                row.update(status=f"trajectory rejected ({r.reason})")
+                rows.append(row)
+                print_row(row)
+                continue
+            m = ing.manifest
+            kw = dict(image_size=(m["width"], m["height"]), trajectory=traj, config=CalibrationConfig(),
+                      rotation=m["rotation"], frame_count=m["frame_count"], fps=m["fps"])
+            if k == 0:  # warm up imports and caches once
+                try:
+                    calibrate(rec["video"], **kw)
+                except RejectedClip:
+                    pass
+                decode_seconds(rec["video"])
+            t_cal, t_dec, c_cal, c_dec, cal, rej = [], [], [], [], None, None
+            for _ in range(max(1, args.repeat)):
+                w, c = decode_seconds(rec["video"])
+                t_dec.append(w)
+                c_dec.append(c)
+                t, c = time.perf_counter(), time.process_time()
+                try:
+                    cal = calibrate(rec["video"], **kw)
+                except RejectedClip as r:
+                    rej = r
+                t_cal.append(time.perf_counter() - t)
+                c_cal.append(time.process_time() - c)
+            row.update(t_cal=min(t_cal), t_dec=min(t_dec), ratio=min(t_cal) / min(t_dec),
+                       cpu_cal=min(c_cal), cpu_dec=min(c_dec), cpu_ratio=min(c_cal) / min(c_dec))
+            if rej is not None:
+                row.update(status=f"rejected ({rej.reason})", message=rej.message)
+            else:
+                h_scaled = cal.camera_height * row["lane_width_true"] / 3.6
+                row.update(
+                    status="ok", yaw_est=cal.yaw_deg, pitch_est=cal.pitch_deg, h_est=cal.camera_height,
+                    yaw_err=cal.yaw_deg - row["yaw_true"], pitch_err=cal.pitch_deg - row["pitch_true"],
+                    h_err_pct=100.0 * (cal.camera_height / row["h_true"] - 1.0),
+                    h_err36_pct=100.0 * (h_scaled / row["h_true"] - 1.0),
+                    key_frames=cal.spread["n_key_frames"], inliers=cal.spread["n_inliers"],
+                    spread_yaw=cal.spread["yaw_deg"], spread_pitch=cal.spread["pitch_deg"],
+                    decoded=cal.method["frames_decoded"], frames=m["frame_count"],
+                )
+            rows.append(row)
+            print_row(row, header=(k == 0))
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    summary = summarise(rows)
+    summary["wall_s"] = round(time.perf_counter() - t_all, 1)
+    print_summary(summary)
+    if args.json:
+        args.json.write_text(json.dumps({"rows": rows, "summary": summary, "size": list(args.size), "duration": args.duration}, indent=1))
+    return 0
+
+
+HEADER = (f"{'seed':>4} {'scenario':<12} {'yaw true':>8} {'est':>7} {'err':>6} | {'pitch true':>10} {'est':>6} {'err':>6} | "
+          f"{'h true':>6} {'est':>5} {'err%':>6} {'err%@3.6':>8} | {'kf':>5} {'spread':>11} | {'cal s':>6} {'dec s':>6} {'ratio':>5} {'cpu':>5}")
+
+
+def print_row(r: dict, header: bool = False) -> None:
+    if header:
+        print(HEADER)
+        print("-" * len(HEADER))
+    if r.get("status") != "ok":
+        print(f"{r['seed']:>4} {r['scenario']:<12} {r['yaw_true']:>8.2f} {'-':>7} {'-':>6} | {r['pitch_true']:>10.2f} {'-':>6} {'-':>6} | "
+              f"{r['h_true']:>6.2f} {'-':>5} {'-':>6} {'-':>8} | {r.get('status')}"
+              + (f"  cal {r['t_cal']:.3f} s / dec {r['t_dec']:.3f} s" if "t_cal" in r else ""))
+        return
+    print(f"{r['seed']:>4} {r['scenario']:<12} {r['yaw_true']:>8.2f} {r['yaw_est']:>7.2f} {r['yaw_err']:>+6.2f} | "
+          f"{r['pitch_true']:>10.2f} {r['pitch_est']:>6.2f} {r['pitch_err']:>+6.2f} | {r['h_true']:>6.2f} {r['h_est']:>5.2f} "
+          f"{r['h_err_pct']:>+6.1f} {r['h_err36_pct']:>+8.1f} | {r['inliers']:>2}/{r['key_frames']:<2} "
+          f"{r['spread_yaw']:>5.2f}/{r['spread_pitch']:<5.2f} | {r['t_cal']:>6.3f} {r['t_dec']:>6.3f} {r['ratio']:>5.2f} {r['cpu_ratio']:>5.2f}", flush=True)
+
+
+def summarise(rows: list[dict]) -> dict:
+    ok = [r for r in rows if r.get("status") == "ok"]
+    out = {"clips": len(rows), "calibrated": len(ok), "rejected": [f"seed {r['seed']}: {r.get('status')}" for r in rows if r.get("status") != "ok"]}
+    if not ok:
+        return out
+    def stats(key):
+        a = np.abs([r[key] for r in ok])
+        return {"median": round(float(np.median(a)), 4), "p90": round(float(np.percentile(a, 90)), 4), "max": round(float(a.max()), 4)}
+    out["yaw_abs_err_deg"] = stats("yaw_err")
+    out["pitch_abs_err_deg"] = stats("pitch_err")
+    out["height_abs_err_pct_prior_3.6"] = stats("h_err_pct")
+    out["height_abs_err_pct_true_width_3.6"] = stats("h_err36_pct")
+    ratios = np.array([r["ratio"] for r in rows if "ratio" in r])
+    out["time_ratio"] = {"median": round(float(np.median(ratios)), 4), "max": round(float(ratios.max()), 4)}
+    cpu = np.array([r["cpu_ratio"] for r in rows if "cpu_ratio" in r])
+    out["cpu_time_ratio"] = {"median": round(float(np.median(cpu)), 4), "max": round(float(cpu.max()), 4)}
+    out["targets"] = TARGETS
+    out["pass"] = {
+        "yaw": out["yaw_abs_err_deg"]["median"] <= TARGETS["median_deg"] and out["yaw_abs_err_deg"]["p90"] <= TARGETS["p90_deg"],
+        "pitch": out["pitch_abs_err_deg"]["median"] <= TARGETS["median_deg"] and out["pitch_abs_err_deg"]["p90"] <= TARGETS["p90_deg"],
+        "height": out["height_abs_err_pct_true_width_3.6"]["max"] <= TARGETS["height_pct"],
+        "time": out["time_ratio"]["max"] <= TARGETS["time_ratio"],
+    }
+    return out
+
+
+def print_summary(s: dict) -> None:
+    print()
+    print(f"clips {s['clips']}, calibrated {s['calibrated']}" + (f", not calibrated: {'; '.join(s['rejected'])}" if s["rejected"] else ""))
+    if "yaw_abs_err_deg" not in s:
+        return
+    for name, key, unit in (("yaw |err|", "yaw_abs_err_deg", "deg"), ("pitch |err|", "pitch_abs_err_deg", "deg"),
+                            ("height |err| (3.6 m prior)", "height_abs_err_pct_prior_3.6", "%"),
+                            ("height |err| (true width 3.6 m)", "height_abs_err_pct_true_width_3.6", "%")):
+        v = s[key]
+        print(f"{name:<32} median {v['median']:.3f} {unit}, p90 {v['p90']:.3f} {unit}, max {v['max']:.3f} {unit}")
+    t = s["time_ratio"]
+    print(f"{'calibration / decode wall time':<32} median {t['median']:.3f}, max {t['max']:.3f}")
+    t = s["cpu_time_ratio"]
+    print(f"{'calibration / decode CPU time':<32} median {t['median']:.3f}, max {t['max']:.3f}")
+    print("targets: " + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in s["pass"].items())
+          + f"  (median <= {TARGETS['median_deg']} deg, p90 <= {TARGETS['p90_deg']} deg, height <= {TARGETS['height_pct']} %, "
+          f"ratio <= {TARGETS['time_ratio']})")
+    print(f"wall time {s.get('wall_s')} s")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

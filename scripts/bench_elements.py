@@ -1,0 +1,168 @@
+#!/usr/bin/env python
+"""Accuracy and speed of the elements stage (pre-annotations) on synthetic clips.
+
+For each clip (default: 6 clips of 20 s at 640x360, scenarios straight / curve /
+intersection / mixed, different seeds):
+
+  (a) TRUE poses: a clip folder whose trajectory.json / calibration.json are the
+      synthetic truth (``bddmap.elements_eval.truth_clip_folder``), then the pixelmap
+      and elements stages;
+  (b) ESTIMATED poses: ``bddmap build-pixelmap`` as a user runs it (ingest ->
+      trajectory -> calibration -> pixelmap -> elements; the clip may be rejected).
+
+Metric: Chamfer-distance AP at 0.5 / 1.0 / 1.5 m (``bddmap.metrics_vector``, MapTR's
+protocol: 100 points per line, greedy matching in descending confidence, area under
+the precision-recall curve, detections pooled over the clips) for divider and
+boundary.  Unlike MapTR (an ego-centric 60 x 30 m window per frame) this evaluates
+the whole clip's map in the world frame: the true map is clipped to the area the
+true-pose pixel map shows (``pixelmap_source.png`` written), the same area for
+both modes; every piece of a true line inside it is one instance (pieces under
+2 m dropped).  With estimated poses the whole map is offset by the GPS error (a few
+metres), so AP at 0.5 m is expected to be low.  ``distance`` "polyline" (default:
+point-to-line) and "points" (MapTR exactly: point-to-sampled-point) are both shown.
+
+    .venv/bin/python scripts/bench_elements.py [--clips 6] [--duration 20] [--size 640x360]
+        [--seed 1] [--workdir DIR] [--json OUT.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+SCENARIOS = ("straight", "curve", "intersection", "mixed")
+
+
+def make_clip(root: Path, seed: int, scenario: str, duration: float, size: tuple[int, int]) -> str:
+    from bddmap.synth import SynthConfig, generate
+
+    if (root / "videos").is_dir() and any((root / "videos").glob("*.mov")):
+        return next((root / "videos").glob("*.mov")).stem
+    r = generate(root, SynthConfig(seed=seed, duration=duration, width=size[0], height=size[1], scenario=scenario))
+    return r.clip_id
+
+
+def run_clip(root: Path, cid: str, force: bool) -> dict:
+    from bddmap import elements, pixelmap
+    from bddmap.clipdir import ClipDir
+    from bddmap.elements_eval import seen_area, truth_clip_folder, truth_in_area
+    from bddmap.annotation import load_annotation
+    from bddmap.pipeline import process_clip
+
+    out = {"clip_id": cid, "root": str(root)}
+    # (a) true poses
+    tclip = truth_clip_folder(root, cid, root / "truth_clips" / cid, force=force)
+    t0 = time.perf_counter()
+    pm = pixelmap.run_stage(tclip, force=force)
+    t1 = time.perf_counter()
+    el = elements.run_stage(tclip, force=force)
+    t2 = time.perf_counter()
+    out["true"] = {"pixelmap_s": tclip.load_json("reports/pixelmap.json").get("seconds"),
+                   "elements_s": el.report.get("seconds"), "skipped": [pm.skipped, el.skipped],
+                   "wall_s": round(t2 - t0, 3), "report": el.report}
+    area = seen_area(tclip)
+    truth = truth_in_area(load_annotation(root / "truth" / cid / "map.json"), area)
+    out["truth"] = truth
+    out["pred_true"] = el.annotation
+    # (b) estimated poses: the user's command
+    r = process_clip(root / "videos" / f"{cid}.mov", info=root / "info" / f"{cid}.json",
+                     clip_dir=root / "clips" / cid, force=force)
+    out["estimated"] = {"status": r.status, "reason": r.reason, "stages": r.stages}
+    clip = ClipDir(root / "clips" / cid)
+    if r.status == "accepted" and clip.exists("elements"):
+        out["pred_est"] = load_annotation(clip.path("elements"))
+        rep = {k: clip.load_json(f"reports/{k}.json").get("seconds") for k in ("pixelmap", "elements")}
+        out["estimated"].update({"pixelmap_s": rep["pixelmap"], "elements_s": rep["elements"]})
+    return out
+
+
+def fmt_table(name: str, res: dict) -> str:
+    lines = [f"{name}: {res['distance']} distance, {res['n_points']} points"]
+    lines.append("  class      AP@0.5  AP@1.0  AP@1.5  mean   truth  pred")
+    for c, ap in res["ap"].items():
+        vals = [ap[k] for k in ("0.5", "1", "1.5")]
+        f = ["  n/a " if v is None else f"{v:6.3f}" for v in vals]
+        m = res["map"][c]
+        lines.append(f"  {c:<10} {f[0]}  {f[1]}  {f[2]}  {'n/a' if m is None else f'{m:.3f}'}  "
+                     f"{res['counts'][c]['truth']:5d} {res['counts'][c]['pred']:5d}")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    from bddmap.metrics_vector import chamfer_ap, chamfer_ap_scenes
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--clips", type=int, default=6)
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--size", default="640x360")
+    ap.add_argument("--seed", type=int, default=1, help="seed of the first clip (the others follow)")
+    ap.add_argument("--scenarios", default=",".join(SCENARIOS), help="cycled over the clips")
+    ap.add_argument("--workdir", type=Path, default=None, help="keep the clips here (default: a temp folder); reused")
+    ap.add_argument("--force", action="store_true", help="redo every stage")
+    ap.add_argument("--json", type=Path, default=None, help="write the results here")
+    args = ap.parse_args()
+    size = tuple(int(v) for v in args.size.lower().split("x"))
+    scen = args.scenarios.split(",")
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_elements_"))
+    work.mkdir(parents=True, exist_ok=True)
+
+    runs = []
+    for k in range(args.clips):
+        seed, sc = args.seed + k, scen[k % len(scen)]
+        root = work / f"{sc}-{seed}"
+        t = time.perf_counter()
+        cid = make_clip(root, seed, sc, args.duration, size)
+        r = run_clip(root, cid, args.force)
+        r["scenario"], r["seed"] = sc, seed
+        runs.append(r)
+        per = chamfer_ap(r["pred_true"].elements, r["truth"].elements)
+        est = chamfer_ap(r["pred_est"].elements, r["truth"].elements) if "pred_est" in r else None
+        print(f"[{k + 1}/{args.clips}] {sc:<12} seed {seed:<3} {cid}  true-pose mAP div {per['map']['divider'] or 0:.3f} "
+              f"bnd {per['map']['boundary'] or 0:.3f}  | estimated: {r['estimated']['status']}"
+              + (f" div {est['map']['divider'] or 0:.3f} bnd {est['map']['boundary'] or 0:.3f}" if est else
+                 f" ({r['estimated']['reason']})")
+              + f"  [{time.perf_counter() - t:.0f} s]", flush=True)
+
+    results = {"config": vars(args) | {"workdir": str(work), "json": str(args.json) if args.json else None},
+               "clips": [], "true": {}, "estimated": {}}
+    for dist in ("polyline", "points"):
+        results["true"][dist] = chamfer_ap_scenes([(r["pred_true"].elements, r["truth"].elements) for r in runs],
+                                                  distance=dist)
+        est = [(r["pred_est"].elements, r["truth"].elements) for r in runs if "pred_est" in r]
+        results["estimated"][dist] = chamfer_ap_scenes(est, distance=dist) if est else None
+    for r in runs:
+        results["clips"].append({
+            "scenario": r["scenario"], "seed": r["seed"], "clip_id": r["clip_id"],
+            "true": {**{k: v for k, v in r["true"].items() if k != "report"},
+                     "ap": chamfer_ap(r["pred_true"].elements, r["truth"].elements)["map"],
+                     "counts": r["true"]["report"].get("counts")},
+            "estimated": {**r["estimated"],
+                          "ap": chamfer_ap(r["pred_est"].elements, r["truth"].elements)["map"] if "pred_est" in r else None},
+        })
+    print()
+    print(f"{len(runs)} clips of {args.duration:g} s at {args.size}; work folder {work}")
+    print(fmt_table("TRUE poses", results["true"]["polyline"]))
+    print(fmt_table("TRUE poses", results["true"]["points"]))
+    n_est = sum(1 for r in runs if "pred_est" in r)
+    if results["estimated"]["polyline"]:
+        print(f"ESTIMATED poses: {n_est} of {len(runs)} clips accepted by build-pixelmap")
+        print(fmt_table("ESTIMATED poses", results["estimated"]["polyline"]))
+        print(fmt_table("ESTIMATED poses", results["estimated"]["points"]))
+    else:
+        print("ESTIMATED poses: no clip accepted by build-pixelmap")
+    pm = [c["true"]["pixelmap_s"] for c in results["clips"] if c["true"]["pixelmap_s"]]
+    es = [c["true"]["elements_s"] for c in results["clips"] if c["true"]["elements_s"]]
+    if pm and es:
+        print(f"speed (true-pose folders): elements {sum(es):.1f} s vs pixelmap {sum(pm):.1f} s "
+              f"= {100 * sum(es) / sum(pm):.0f} % of the pixelmap stage")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,110 @@
+#!/usr/bin/env python
+"""Speed, memory and accuracy of ``bddmap build-pixelmap`` on one synthetic clip.
+
+Measured side by side in one run on the same clip (default: 40 s at 1280x720):
+
+  (a) decode only: read every frame with OpenCV (the physical floor);
+  (b) build-pixelmap: the whole command in a fresh process (ingest, trajectory,
+      calibration, IPM pixel map) -- its wall time, b/a, frames per second and
+      peak RSS;
+  (c) accuracy: painted markings against the true map (bddmap.quality), for the
+      map built with the true poses and camera and for the map the command built
+      with the estimated trajectory and calibration.
+
+    .venv/bin/python scripts/bench_pixelmap.py [--duration 40] [--size 1280x720] [--seed 1] [--workdir DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from bddmap.annotation import load_annotation
+from bddmap.clipdir import ClipDir
+from bddmap.geometry import PixelmapGrid
+from bddmap.pixelmap import PixelmapConfig, build_mosaic
+from bddmap.quality import marking_alignment
+from bddmap.video import VideoReader
+
+
+def decode_only(video: Path) -> tuple[float, int]:
+    t = time.perf_counter()
+    cap = cv2.VideoCapture(str(video))
+    n = 0
+    while cap.grab():
+        cap.retrieve()
+        n += 1
+    cap.release()
+    return time.perf_counter() - t, n
+
+
+def truth_map(root: Path, cid: str, hood_margin: int = 4):
+    P = json.loads((root / "truth" / cid / "poses.json").read_text())
+    C = json.loads((root / "truth" / cid / "camera.json").read_text())
+    poses = np.array([[f["x"], f["y"], f["yaw"]] for f in P["frames"]])
+    with VideoReader(root / "videos" / f"{cid}.mov") as v:
+        m = build_mosaic(v.iter_frames(), poses, np.array(C["K"]), np.array(C["camera_from_ego"]),
+                         C["hood_rows"] + hood_margin, PixelmapConfig())
+    img, src = m.to_arrays()
+    return img, src, m.grid()
+
+
+def fmt(q: dict) -> str:
+    if not q["n"]:
+        return "no paint samples"
+    return (f"median {q['median_px']:.2f} px, p90 {q['p90_px']:.2f} px, {100 * q['within_1px']:.1f} % within 1 px "
+            f"({q['n']} samples)")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=40.0)
+    ap.add_argument("--size", default="1280x720")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--scenario", default="mixed")
+    ap.add_argument("--workdir", type=Path, default=None, help="keep the clip here (default: a temp folder)")
+    args = ap.parse_args()
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_pixelmap_"))
+    bddmap = [sys.executable, "-m", "bddmap"]
+    if not (work / "videos").is_dir():
+        subprocess.run(bddmap + ["synth", str(work), "--seed", str(args.seed), "--duration", str(args.duration),
+                                 "--size", args.size, "--scenario", args.scenario, "--quiet"], check=True)
+    video = next((work / "videos").glob("*.mov"))
+    cid = video.stem
+
+    t_dec, n = decode_only(video)
+    t0 = time.perf_counter()
+    r = subprocess.run(bddmap + ["build-pixelmap", str(video), "--force", "--quiet"], capture_output=True, text=True)
+    t_build = time.perf_counter() - t0
+    rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    print(f"clip: {video} ({n} frames, {args.size})")
+    print(f"(a) decode only     : {t_dec:6.2f} s  {n / t_dec:7.1f} fps")
+    print(f"(b) build-pixelmap  : {t_build:6.2f} s  {n / t_build:7.1f} fps   ratio b/a = {t_build / t_dec:.2f}"
+          f"   peak RSS {rss_mb:.0f} MB")
+    print("    " + (r.stdout.strip() or r.stderr.strip()))
+
+    truth = load_annotation(work / "truth" / cid / "map.json")
+    img, src, grid = truth_map(work, cid)
+    print(f"(c) markings vs truth, true poses + true camera    : {fmt(marking_alignment(img, src, grid, truth))}")
+    clip = ClipDir(work / "clips" / cid)
+    if r.returncode == 0:
+        meta = clip.load_json("pixelmap_meta")
+        W = np.array(meta["world_from_pixelmap"])
+        g = PixelmapGrid(W[0, 2], W[1, 2], meta["resolution"], meta["width"], meta["height"])
+        img = cv2.imread(str(clip.path("pixelmap")))
+        src = cv2.imread(str(clip.path("pixelmap_source")), cv2.IMREAD_UNCHANGED)
+        print(f"    markings vs truth, estimated trajectory + calib: {fmt(marking_alignment(img, src, g, truth))}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

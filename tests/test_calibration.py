@@ -1,0 +1,248 @@
+"""bddmap.calibration and ``bddmap calibrate``: closed loops with geometry, rendered clips,
+lanes files, rejections."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from conftest import write_road_video, write_straight_info
+
+from bddmap import geometry as G
+from bddmap.calibration import (
+    CalibrationConfig,
+    bev_line_angles,
+    bev_residuals,
+    ground_line,
+    calibrate,
+    estimate_hood,
+    solve_closed_form,
+    solve_key_frame,
+)
+from bddmap.cli import main
+from bddmap.errors import RejectedClip
+from bddmap.lanes import FrameLanes, LaneLine, lanes_to_json
+from bddmap.schemas import validate
+
+W, H = 640, 360
+TRUTH = dict(yaw=math.radians(2.3), pitch=math.radians(1.7), camera_height=1.45)
+
+
+def image_line(K, T, y):
+    uv, _ = G.project_ego_points(K, T, np.array([[5.0, y, 0.0], [40.0, y, 0.0]]))
+    return np.cross(np.r_[uv[0], 1.0], np.r_[uv[1], 1.0])
+
+
+def lanes_of(yaw, pitch, h, n=120, size=(W, H), lane_width=3.6, offset=lambda i: 0.0, step=1, heading=0.0, speed=10.0, fps=10.0):
+    """Per-frame ego-lane polylines projected from a known mount (what a perfect detector gives).
+
+    ``offset(i)``: the lane centre's ego y at frame i; ``heading``: the car's heading
+    relative to the lane (rad, CCW), the car then drifting left at ``speed * tan(heading)``.
+    """
+    K = G.image_from_camera(700.0 * size[0] / 1280.0, *size)
+    T = G.camera_from_ego(yaw, pitch, 0.0, h)
+    out = {}
+    xs = np.linspace(4.0, 40.0, 10)
+    c, s_ = math.cos(-heading), math.sin(-heading)
+    for i in range(0, n, step):
+        lines = []
+        centre = offset(i) - speed * i / fps * math.tan(heading)
+        for y, side in ((centre + lane_width / 2, "left"), (centre - lane_width / 2, "right")):
+            road = np.c_[xs, np.full_like(xs, y)]  # lane frame, origin under the camera
+            ego = road @ np.array([[c, s_], [-s_, c]])  # rotate by -heading into the car's frame
+            uv, _ = G.project_ego_points(K, T, np.c_[ego, np.zeros(len(xs))])
+            lines.append(LaneLine(uv, 0.9, "dashed", side))
+        out[i] = FrameLanes(i, tuple(lines), 0.9)
+    return out
+
+
+def straight_trajectory(n=120, fps=10.0, speed=10.0):
+    from bddmap.trajectory import Trajectory
+
+    t = np.arange(n) / fps
+    return Trajectory(fps=fps, start_ms=0.0, origin=G.GeoOrigin(40.0, -74.0), t=t, x=speed * t, y=np.zeros(n),
+                      yaw=np.zeros(n), speed=np.full(n, speed), moving=np.ones(n, bool))
+
+
+# ------------------------------------------------------------------ the paper's procedure
+def test_paper_procedure_equals_the_vanishing_point_and_leaves_lines_parallel_and_symmetric():
+    rng = np.random.default_rng(0)
+    K = G.image_from_camera(700.0, 1280, 720)
+    for _ in range(50):
+        yaw, pitch = np.radians(rng.uniform(-10, 10, 2))
+        h, off, lw = rng.uniform(1.0, 2.0), rng.uniform(-1, 1), rng.uniform(2.8, 3.8)
+        T = G.camera_from_ego(yaw, pitch, 0.0, h)
+        ll, lr = image_line(K, T, off + lw / 2), image_line(K, T, off - lw / 2)
+        y1, p1, rounds = solve_key_frame(ll, lr, K)
+        y2, p2 = solve_closed_form(ll, lr, K)
+        assert abs(y1 - yaw) < 1e-9 and abs(p1 - pitch) < 1e-9
+        assert abs(y2 - yaw) < 1e-9 and abs(p2 - pitch) < 1e-9
+        assert rounds <= 4
+        r = bev_residuals(ll, lr, K, y1, p1)
+        assert abs(r["parallel_deg"]) < 1e-7 and abs(r["axis_deg"]) < 1e-7
+        assert r["width_h1"] * h == pytest.approx(lw, rel=1e-9)
+        # a wrong pitch leaves the lines converging: the criterion sees it
+        assert abs(bev_residuals(ll, lr, K, y1, p1 + 0.01)["parallel_deg"]) > 0.05
+        # the fast BEV angles are the ground lines' directions
+        for y, p in ((0.0, 0.0), (yaw, pitch), (0.1, -0.05)):
+            fast = bev_line_angles(ll, lr, K, y, p)
+            slow = [math.atan2(-g[0] * np.sign(g[1] or 1.0), abs(g[1])) for g in (ground_line(ll, K, y, p), ground_line(lr, K, y, p))]
+            np.testing.assert_allclose(fast, slow, atol=1e-12)
+
+
+def test_estimate_hood_finds_the_static_band():
+    rng = np.random.default_rng(1)
+    frames = []
+    for _ in range(6):
+        f = rng.integers(60, 200, (200, 320)).astype(np.uint8)
+        f[170:] = 30
+        f[160:, :40] = 30  # a hood edge higher at one side counts from its highest point
+        frames.append(f)
+    assert 156 <= estimate_hood(frames) <= 160  # moved up by 1 % of the height to be safe
+    still = [np.full((200, 320), 90, np.uint8)] * 6
+    assert estimate_hood(still) is None
+
+
+# ------------------------------------------------------------------ rendered clips
+@pytest.fixture(scope="module")
+def road_clip(tmp_path_factory):
+    """A 12 s rendered 640x360 clip at 10 fps of known mount + a matching straight-drive info."""
+    d = tmp_path_factory.mktemp("road")
+    video = write_road_video(d / "road.mov", n_frames=120, fps=10, size=(W, H), hood_rows=20, **TRUTH)
+    info = write_straight_info(d / "road.json", 12.0)
+    return video, info
+
+
+def test_calibrate_recovers_a_rendered_extrinsic(road_clip):
+    video, _ = road_clip
+    cal = calibrate(video, config=CalibrationConfig())  # no trajectory: every frame is a candidate
+    assert abs(cal.yaw - TRUTH["yaw"]) < math.radians(0.3)
+    assert abs(cal.pitch - TRUTH["pitch"]) < math.radians(0.3)
+    assert cal.camera_height == pytest.approx(TRUTH["camera_height"], rel=0.03)
+    assert cal.roll == 0.0
+    assert H - 20 - 6 <= cal.hood_v <= H - 20  # never below the hood (1 % margin)
+    assert cal.spread["n_inliers"] >= 5
+    assert cal.residuals["parallel_deg_median"] < 0.3
+    assert cal.method["frames_decoded"] <= 0.2 * 120  # only key-frame candidates are decoded
+    np.testing.assert_allclose(cal.camera_from_ego, G.camera_from_ego(cal.yaw, cal.pitch, 0.0, cal.camera_height))
+
+
+def test_cli_calibrate_writes_a_valid_calibration_and_skips_when_up_to_date(road_clip, tmp_path, capsys):
+    video, info = road_clip
+    out = tmp_path / "clip"
+    assert main(["calibrate", str(video), "--info", str(info), "--out", str(out), "--quiet"]) == 0
+    line = capsys.readouterr().out.strip()
+    assert "calibration written" in line and "key frames agree" in line and len(line.splitlines()) == 1
+    doc = json.loads((out / "calibration.json").read_text())
+    validate("calibration", doc)
+    assert doc["image_size"] == [W, H]
+    np.testing.assert_allclose(doc["K"], G.image_from_camera(350.0, W, H))
+    assert abs(doc["yaw_deg"] - math.degrees(TRUTH["yaw"])) < 0.3
+    assert abs(doc["pitch_deg"] - math.degrees(TRUTH["pitch"])) < 0.3
+    assert doc["camera_height"] == pytest.approx(TRUTH["camera_height"], rel=0.03)
+    assert set(doc["key_frames"]) <= {k["index"] for k in doc["key_frame_estimates"]}
+    np.testing.assert_allclose(doc["camera_from_ego"], G.camera_from_ego(doc["yaw"], doc["pitch"], 0.0, doc["camera_height"]), atol=1e-7)
+    assert json.loads((out / "clip.json").read_text())["status"] == "accepted"
+    assert main(["calibrate", str(video), "--info", str(info), "--out", str(out), "--quiet"]) == 0
+    assert "up to date" in capsys.readouterr().out
+    # a known height replaces the lane-width prior
+    assert main(["calibrate", str(video), "--info", str(info), "--out", str(out), "--quiet", "--height", "1.3"]) == 0
+    doc = json.loads((out / "calibration.json").read_text())
+    assert doc["camera_height"] == 1.3 and doc["method"]["height_source"] == "user"
+    assert doc["residuals"]["lane_width_m"] == pytest.approx(3.6 * 1.3 / TRUTH["camera_height"], rel=0.03)
+
+
+def test_cli_rejects_a_clip_without_lane_lines(tmp_path, capsys):
+    video = write_road_video(tmp_path / "blank.mov", n_frames=110, fps=10, size=(320, 180), lines=[], **TRUTH)
+    info = write_straight_info(tmp_path / "blank.json", 11.0)
+    out = tmp_path / "clip"
+    assert main(["calibrate", str(video), "--info", str(info), "--out", str(out), "--quiet"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert err.startswith(f"{video}: rejected (no_key_frames): ")
+    m = json.loads((out / "clip.json").read_text())
+    assert m["status"] == "rejected"
+    assert m["rejection"]["stage"] == "calibration" and m["rejection"]["reason"] == "no_key_frames"
+    assert not (out / "calibration.json").exists()
+
+
+def test_cli_honours_a_lanes_file(road_clip, tmp_path, capsys):
+    video, info = road_clip
+    other = dict(yaw=math.radians(-1.0), pitch=math.radians(3.0), h=1.3)
+    lanes = lanes_of(other["yaw"], other["pitch"], other["h"], step=5)
+    path = tmp_path / "lanes.json"
+    path.write_text(json.dumps(lanes_to_json(lanes.values(), (W, H), "geometry")))
+    out = tmp_path / "clip"
+    assert main(["calibrate", str(video), "--info", str(info), "--out", str(out), "--quiet", "--lanes", str(path)]) == 0
+    doc = json.loads((out / "calibration.json").read_text())
+    # the file's lines, not the video's: the other mount comes out
+    assert doc["yaw_deg"] == pytest.approx(-1.0, abs=0.01)  # points are stored to 0.01 px
+    assert doc["pitch_deg"] == pytest.approx(3.0, abs=0.01)
+    assert doc["camera_height"] == pytest.approx(1.3, rel=1e-3)
+    assert doc["method"]["lanes"] == "file" and doc["method"]["frames_decoded"] == 0
+    assert main(["calibrate", str(video), "--info", str(info), "--out", str(out), "--quiet", "--lanes", str(tmp_path / "nope.json")]) == 1
+    assert "nope.json" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ decisions on lanes input
+def run_lanes(lanes, **cfg):
+    cfg.setdefault("candidate_step", 10)  # file frames 10 apart (1 s at 10 fps) are the candidates
+    return calibrate(None, (W, H), None, CalibrationConfig(**cfg), lanes=lanes, frame_count=120, fps=10.0)
+
+
+def test_key_frames_disagreeing_reject_the_clip():
+    a = lanes_of(math.radians(1.0), math.radians(2.0), 1.4)
+    b = lanes_of(math.radians(4.0), math.radians(-1.0), 1.4)
+    mixed = {i: (a if (i // 10) % 2 else b)[i] for i in a}
+    with pytest.raises(RejectedClip) as e:
+        run_lanes(mixed)
+    assert e.value.reason == "calibration_disagreement" and e.value.stage == "calibration"
+    # a minority of outliers is voted down instead
+    few = {i: (b if i in (20, 70) else a)[i] for i in a}
+    cal = run_lanes(few)
+    assert cal.yaw_deg == pytest.approx(1.0, abs=1e-6)
+    assert cal.spread["n_inliers"] == cal.spread["n_key_frames"] - 2
+
+
+def test_implausible_extrinsic_is_rejected():
+    with pytest.raises(RejectedClip) as e:
+        run_lanes(lanes_of(0.0, math.radians(20.0), 1.4))
+    assert e.value.reason == "implausible_extrinsic"
+    with pytest.raises(RejectedClip) as e:  # a 3.6 m lane seen as if from 3 m up
+        run_lanes(lanes_of(0.0, math.radians(2.0), 1.4, lane_width=1.6))
+    assert e.value.reason == "implausible_extrinsic" and "height" in e.value.message
+    assert run_lanes(lanes_of(0.0, math.radians(20.0), 1.4), max_abs_pitch_deg=25.0).pitch_deg == pytest.approx(20.0)
+
+
+def test_lane_changes_and_curves_are_not_key_frames():
+    # drifting 1 m/s sideways during frames 40-55 (10 fps): a lane change
+    off = lambda i: 0.1 * (np.clip(i, 40, 55) - 40)  # noqa: E731
+    cal = run_lanes(lanes_of(math.radians(1.0), math.radians(2.0), 1.4, offset=off))
+    assert cal.candidates["lane_change"] >= 2
+    assert not any(41 <= k.index <= 59 for k in cal.key_frames)
+    # a bent polyline is a curve
+    lanes = lanes_of(math.radians(1.0), math.radians(2.0), 1.4)
+    bent = {}
+    for i, fl in lanes.items():
+        ln = fl.lines[0]
+        p = ln.points.copy()
+        p[:, 0] += 0.02 * (p[:, 1] - p[:, 1].mean()) ** 2 / 10 if i % 20 == 0 else 0.0
+        bent[i] = FrameLanes(i, (LaneLine(p, 0.9, "dashed", "left"), fl.lines[1]), 0.9)
+    cal = run_lanes(bent)
+    assert cal.candidates.get("curved_line", 0) >= 5
+    assert all(k.index % 20 for k in cal.key_frames)
+
+
+def test_the_cars_heading_in_its_lane_is_taken_out_of_the_yaw():
+    """A car heading 0.5 deg left of its lane sees the lane 0.5 deg to the right: without
+    the correction that would be mount yaw; the drift in the lane gives it away."""
+    mount_yaw, heading = math.radians(1.0), math.radians(0.5)
+    lanes = lanes_of(mount_yaw, math.radians(2.0), 1.4, heading=heading, step=2)
+    traj = straight_trajectory()
+    kw = dict(image_size=(W, H), trajectory=traj, lanes=lanes, frame_count=120, fps=10.0)
+    plain = calibrate(None, config=CalibrationConfig(candidate_step=2, heading_correction=False), **kw)
+    assert plain.yaw_deg == pytest.approx(1.5, abs=0.01)
+    cal = calibrate(None, config=CalibrationConfig(candidate_step=2), **kw)
+    assert cal.yaw_deg == pytest.approx(1.0, abs=0.03)
+    assert cal.pitch_deg == pytest.approx(2.0, abs=0.01)
+    assert all(k.heading == pytest.approx(heading, abs=0.002) for k in cal.key_frames)

@@ -1,0 +1,141 @@
+"""NeMO end to end: forward_clip, gradients, training, stream == training step."""
+
+import doctest
+import math
+
+import pytest
+import torch
+
+from bddmap.geometry import BevGrid
+from bddmap.nemo import Maxpool, NeMO, Overwrite, ablation, model, preset
+from bddmap.nemo.config import ABLATIONS
+
+G = BevGrid(rows=16, cols=16, resolution=0.5)
+
+
+def clip(B=2, T=4, seed=0):
+    """Synthetic clips: a straight road with two lane lines, driven forward with a slight turn."""
+    g = torch.Generator().manual_seed(seed)
+    poses = torch.zeros(B, T, 3, dtype=torch.float64)
+    for b in range(B):
+        yaw = 0.3 * b + 0.1
+        for t in range(T):
+            poses[b, t] = torch.tensor([1.3 * t * math.cos(yaw) + b, 1.3 * t * math.sin(yaw), yaw + 0.02 * t])
+    bev = torch.rand(B, T, 4, 16, 16, generator=g)
+    bev[:, :, 0] += 2.0
+    bev[:, :, 1, :, 4] += 3.0  # a divider along the road
+    bev[:, :, 3, :, 12] += 3.0  # a boundary
+    bev = bev / bev.sum(2, keepdim=True)
+    masks = torch.ones(B, T, 16, 16, dtype=torch.bool)
+    masks[:, :, :4, :3] = False  # a corner outside the field of view
+    return bev, poses, masks
+
+
+def test_doctests():
+    assert doctest.testmod(model).failed == 0
+
+
+@pytest.mark.parametrize("frame", ["world", "ego"])
+def test_forward_clip_shapes(frame):
+    m = NeMO(preset("cpu", fusion_frame=frame))
+    bev, poses, masks = clip()
+    plane = m.plane_for(poses, G, 40, 48)
+    out = m.forward_clip(bev, poses, plane, G, masks, keep_steps=True)
+    assert out.logits.shape == (2, 4, 40, 48)
+    assert out.observed.shape == (2, 40, 48) and out.observed.dtype == torch.bool
+    assert out.step_logits.shape == (2, 4, 4, 40, 48) and out.step_masks.shape == (2, 4, 40, 48)
+    assert torch.equal(out.observed, out.step_masks.any(1))
+    assert torch.allclose(out.step_logits[:, -1], out.logits)
+    assert out.observed.float().mean() > 0.1
+
+
+def test_forward_clip_rejects_bad_shapes():
+    m = NeMO()
+    bev, poses, masks = clip()
+    with pytest.raises(ValueError, match="poses"):
+        m.forward_clip(bev, poses[:, :2], m.plane_for(poses, G, 32, 32), G)
+    with pytest.raises(ValueError, match="bev grid"):
+        m.forward_clip(bev, poses, m.plane_for(poses, G, 32, 32), BevGrid(rows=20, cols=16, resolution=0.5))
+
+
+@pytest.mark.parametrize("name", list(ABLATIONS))
+def test_all_parameters_get_gradients(name):
+    torch.manual_seed(0)
+    cfg = ablation(preset("cpu", smooth_input=True, lsa_pos="learned"), name)
+    m = NeMO(cfg).train()
+    bev, poses, masks = clip()
+    out = m.forward_clip(bev, poses, m.plane_for(poses, G, 40, 40), G, masks)
+    target = torch.randint(0, 4, (2, 40, 40))
+    m.loss(out, target).backward()
+    for n, p in m.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, n
+
+
+def test_tiny_training_lowers_loss():
+    torch.manual_seed(0)
+    m = NeMO(preset("cpu"))
+    bev, poses, masks = clip(B=2, T=3)
+    plane = m.plane_for(poses, G, 32, 32)
+    # ground truth: the noise-free road in the plane (divider / boundary lines, background elsewhere)
+    clean = torch.zeros(2, 3, 4, 16, 16)
+    clean[:, :, 0] = 1
+    clean[:, :, :, :, 4] = torch.tensor([0.0, 1, 0, 0])[:, None]
+    clean[:, :, :, :, 12] = torch.tensor([0.0, 0, 0, 1])[:, None]
+    gt = Overwrite().forward_clip(clean, poses, plane, G).logits.argmax(1)
+    opt = torch.optim.Adam(m.parameters(), lr=2e-2, weight_decay=1e-7)
+    losses = []
+    for _ in range(12):
+        opt.zero_grad()
+        loss = m.loss(m.forward_clip(bev, poses, plane, G, masks), gt)
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.6 * losses[0], losses
+
+
+def test_soft_targets_and_many_to_many_loss():
+    m = NeMO(preset("cpu", supervision="many_to_many"))
+    bev, poses, masks = clip(T=2)
+    out = m.forward_clip(bev, poses, m.plane_for(poses, G, 32, 32), G, masks)
+    assert out.step_logits is not None  # kept automatically for many-to-many
+    onehot = torch.nn.functional.one_hot(torch.randint(0, 4, (2, 32, 32)), 4).permute(0, 3, 1, 2).float()
+    assert torch.isfinite(m.loss(out, onehot))
+
+
+@pytest.mark.parametrize("frame", ["world", "ego"])
+@pytest.mark.parametrize("fuser", ["nemo", "overwrite", "maxpool"])
+def test_stream_equals_training_step(frame, fuser):
+    """StreamFuser on a tiled map == forward_clip on a clip plane (eval mode), cell for cell."""
+    torch.manual_seed(0)
+    f = {"nemo": lambda: NeMO(preset("cpu", fusion_frame=frame, smooth_input=True)), "overwrite": Overwrite,
+         "maxpool": Maxpool}[fuser]().eval()  # fmt: skip
+    bev, poses, masks = clip(B=1)
+    plane = f.plane_for(poses, G, 72, 72)  # holds every footprint plus the halo
+    with torch.no_grad():
+        out = f.forward_clip(bev, poses, plane, G, masks)
+    s = f.stream(G, tile=8)
+    for t in range(4):
+        s.step(bev[0, t], poses[0, t], masks[0, t])
+    r0, c0 = plane.origin[0].tolist()
+    win = s.map.get_window(r0, c0, 72, 72)
+    assert torch.equal(win[4] > 0.5, out.observed[0])
+    assert torch.allclose(win[:4], out.logits[0], atol=1e-5)
+
+
+def test_stream_interface():
+    m = NeMO()
+    s = m.stream(G, tile=8)
+    assert not m.training
+    bev, poses, masks = clip(B=1)
+    for t in range(4):
+        assert s.step(bev[0, t].numpy(), poses[0, t].numpy(), masks[0, t]) > 0
+    p, seen = s.read_ego(poses[0, -1], return_mask=True)
+    assert p.shape == (4, 16, 16) and seen.dtype == torch.bool
+    assert torch.allclose(p.sum(0)[seen], torch.tensor(1.0), atol=1e-5)
+    assert not p[:, ~seen].any()
+    scene, obs = s.render(return_mask=True)
+    assert scene.shape[0] == 4 and obs.any()
+    g = s.scene_grid((-5, -5, 15, 10), 0.25)
+    assert s.render((-5, -5, 15, 10), 0.25).shape == (4, g.height, g.width)
+    s.reset()
+    assert s.map.n_tiles == 0 and not s.read_ego(poses[0, 0]).any()

@@ -1,0 +1,141 @@
+"""LSA, HomoGridFusion, smoothing and config of bddmap.nemo: shapes, locality, presets."""
+
+import doctest
+
+import pytest
+import torch
+
+from bddmap.nemo import config, fusion, lsa
+from bddmap.nemo.config import NemoConfig, ablation, preset
+from bddmap.nemo.fusion import GaussianSmoother, HomoGridFusion
+from bddmap.nemo.lsa import LocalSpatialAttention
+
+
+@pytest.mark.parametrize("mod", [config, fusion, lsa])
+def test_doctests(mod):
+    assert doctest.testmod(mod).failed == 0
+
+
+# --------------------------------------------------------------------------- LSA
+@pytest.mark.parametrize("kernel", [3, 5])
+@pytest.mark.parametrize("pos", ["sine", "learned"])
+@pytest.mark.parametrize("residual", [True, False])
+def test_lsa_shapes(kernel, pos, residual):
+    m = LocalSpatialAttention(4, dim=8, heads=2, kernel=kernel, pos=pos, residual=residual)
+    for B, H, W in [(1, 7, 9), (3, 12, 12)]:
+        assert m(torch.rand(B, 4, H, W)).shape == (B, 4, H, W)
+
+
+@pytest.mark.parametrize("kernel", [3, 5])
+def test_lsa_is_local(kernel):
+    torch.manual_seed(0)
+    m = LocalSpatialAttention(4, dim=8, heads=2, kernel=kernel)
+    x = torch.rand(1, 4, 15, 15)
+    y0 = m(x)
+    x2 = x.clone()
+    r = kernel // 2
+    x2[0, :, 7, 7 + r + 1] += 5.0  # just outside the neighbourhood of (7, 7)
+    x2[0, :, 7 + r + 1, 7] += 5.0
+    y1 = m(x2)
+    assert torch.allclose(y0[0, :, 7, 7], y1[0, :, 7, 7])
+    x3 = x.clone()
+    x3[0, :, 7 + r, 7 - r] += 5.0  # inside: changes the output
+    assert not torch.allclose(y0[0, :, 7, 7], m(x3)[0, :, 7, 7])
+
+
+def test_lsa_query_depends_on_position():
+    torch.manual_seed(0)
+    m = LocalSpatialAttention(4, dim=8, heads=2, kernel=3, residual=False)
+    y = m(torch.ones(1, 4, 9, 9))  # constant input: only the query varies over the grid
+    assert not torch.allclose(y[0, :, 4, 4], y[0, :, 1, 7])
+
+
+def test_lsa_gradcheck():
+    torch.manual_seed(0)
+    m = LocalSpatialAttention(2, dim=4, heads=2, kernel=3).double()
+    x = torch.rand(1, 2, 4, 5, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(m, (x,), eps=1e-6, atol=1e-5)
+
+
+# --------------------------------------------------------------------------- fusion
+def test_paper_preset_conv_channels():
+    f = HomoGridFusion(preset("paper"))
+    assert f.conv_channels == [64, 128, 256]
+    convs = [m for m in f.convs if isinstance(m, torch.nn.Conv2d)]
+    assert [c.kernel_size for c in convs] == [(3, 3)] * 3
+    layers = [type(m).__name__ for m in f.convs]
+    assert layers == ["Conv2d", "ReLU", "MaxPool3x3", "Conv2d", "ReLU", "MaxPool3x3", "Conv2d", "BatchNorm2d", "ReLU"]
+    assert f.block1.lstm.bidirectional and f.block1.lstm.input_size == 256
+    assert f.block2.mlp[-1].out_features == 4 and f.block2.summary
+
+
+@pytest.mark.parametrize("mode", ["conv2d", "conv1d", "none"])
+def test_fusion_shapes_and_cell_subset(mode):
+    torch.manual_seed(0)
+    f = HomoGridFusion(preset("cpu", conv_mode=mode)).eval()
+    seq = torch.rand(2, 3, 5, 9, 10)
+    full = f(seq)
+    assert full.shape == (2, 4, 9, 10)
+    cells = torch.rand(2, 9, 10) > 0.5
+    sub = f(seq, cells).permute(0, 2, 3, 1)
+    assert torch.allclose(sub[cells], full.permute(0, 2, 3, 1)[cells], atol=1e-6)
+    assert not sub[~cells].any()
+
+
+@pytest.mark.parametrize("mode,halo", [("conv2d", 5), ("conv1d", 0), ("none", 0)])
+def test_fusion_halo_is_receptive_field(mode, halo):
+    torch.manual_seed(0)
+    f = HomoGridFusion(preset("cpu", conv_mode=mode)).eval()
+    assert f.halo == halo
+    seq = torch.rand(1, 2, 5, 15, 15)
+    y0 = f(seq)[0, :, 7, 7]
+    s2 = seq.clone()
+    s2[0, :, :, 7, 7 + halo + 1] += 3.0
+    assert torch.allclose(y0, f(s2)[0, :, 7, 7])
+    if halo:
+        s3 = seq.clone()
+        s3[0, :, :, 7, 7 + halo] += 3.0
+        assert not torch.allclose(y0, f(s3)[0, :, 7, 7])
+
+
+def test_fast_maxpool_matches_maxpool2d():
+    x = torch.randn(2, 3, 9, 11)
+    with torch.no_grad():
+        assert torch.equal(fusion.MaxPool3x3()(x), torch.nn.MaxPool2d(3, 1, 1)(x))
+    xg = x.clone().requires_grad_()
+    y = fusion.MaxPool3x3()(xg)
+    y.sum().backward()
+    assert torch.equal(y.detach(), torch.nn.MaxPool2d(3, 1, 1)(x)) and xg.grad is not None
+
+
+def test_gaussian_smoother():
+    s = GaussianSmoother(7, 5.0)
+    assert s.weight.shape == (1, 1, 7, 7) and torch.isclose(s.weight.sum(), torch.tensor(1.0))
+    x = torch.full((1, 4, 12, 12), 0.25)
+    mask = torch.zeros(1, 12, 12, dtype=torch.bool)
+    mask[:, 3:, 2:9] = True
+    y = s(x, mask)
+    assert torch.allclose(y[0][:, mask[0]], torch.tensor(0.25))  # no fading at the field-of-view edge
+    assert not y[0][:, ~mask[0]].any()
+
+
+# --------------------------------------------------------------------------- config
+def test_config_json_round_trip_and_strictness():
+    for name in ("cpu", "paper"):
+        c = preset(name)
+        assert NemoConfig.from_json(c.to_json()) == c
+    with pytest.raises(ValueError, match="unknown keys"):
+        NemoConfig.from_dict({**preset().to_dict(), "lstm_layers": 3})
+    with pytest.raises(ValueError, match="conv_mode"):
+        preset("cpu", conv_mode="conv3d")
+    with pytest.raises(ValueError, match="preset"):
+        preset("gpu")
+
+
+def test_ablations():
+    base = preset("cpu")
+    assert ablation(base, "no_lsa").use_lsa is False
+    assert ablation(base, "many_to_many").supervision == "many_to_many"
+    assert ablation(base, "lstm_only").conv_mode == "none"
+    assert ablation(base, "conv1d_lstm").conv_mode == "conv1d"
+    assert ablation(base, "full") == base

@@ -1,0 +1,114 @@
+import numpy as np
+import pytest
+
+from bddmap.errors import InputError
+from bddmap.video import VideoReader, count_frames, probe, rotate_frame, rotation_from_ccw
+from conftest import write_test_video
+
+
+# ------------------------------------------------------------------ rotation on arrays
+def test_rotate_frame_known_answers():
+    a = np.arange(6).reshape(2, 3)
+    assert rotate_frame(a, 0) is a
+    np.testing.assert_array_equal(rotate_frame(a, 90), [[3, 0], [4, 1], [5, 2]])
+    np.testing.assert_array_equal(rotate_frame(a, 180), a[::-1, ::-1])
+    np.testing.assert_array_equal(rotate_frame(a, 270), [[2, 5], [1, 4], [0, 3]])
+    with pytest.raises(ValueError):
+        rotate_frame(a, 45)
+
+
+@pytest.mark.parametrize("rot", [0, 90, 180, 270])
+def test_rotate_frame_round_trip_and_colour_axis(rot):
+    a = np.random.default_rng(rot).integers(0, 255, (4, 6, 3), dtype=np.uint8)
+    r = rotate_frame(a, rot)
+    assert r.shape == ((6, 4, 3) if rot in (90, 270) else (4, 6, 3))
+    np.testing.assert_array_equal(rotate_frame(r, (360 - rot) % 360), a)
+
+
+def test_rotation_from_ccw():
+    assert [rotation_from_ccw(c) for c in (0, 90, -90, 180, -180, 270)] == [0, 270, 90, 180, 180, 90]
+
+
+# ------------------------------------------------------------------ a rotation tag in a real file
+@pytest.mark.parametrize("rot", [90, 180, 270])
+def test_rotation_tag_is_honoured(tmp_path, rot):
+    """The video stores the frame sideways with a display matrix; frames come back upright."""
+    W, H = 64, 48  # upright size
+    upright = np.zeros((H, W, 3), np.uint8)
+    upright[:12, :16] = 255  # marker in the top-left corner of the upright image
+    coded = rotate_frame(upright, (360 - rot) % 360)  # what the phone stored
+    # the display matrix turns coded -> upright by `rot` clockwise = -rot counter-clockwise
+    path = write_test_video(tmp_path / "r.mov", n_frames=3, size=(coded.shape[1], coded.shape[0]),
+                            rotation_ccw=-rot, frame_fn=lambda i: coded)
+    meta = probe(path)
+    assert meta.rotation == rot
+    assert (meta.width, meta.height) == (W, H)
+    with VideoReader(path) as v:
+        f = v.read(0)
+    assert f.shape == (H, W, 3)
+    bright = np.argwhere(f[..., 1] > 128)
+    assert bright.min(0).tolist() == [0, 0]
+    assert bright.max(0)[0] < 16 and bright.max(0)[1] < 20
+
+
+# ------------------------------------------------------------------ counts, fps, access
+@pytest.fixture
+def indexed_video(tmp_path):
+    return write_test_video(tmp_path / "clip.mov", n_frames=50, fps=10)
+
+
+def _index(frame):
+    return int(round(float(frame[..., 1].mean()) / 4))
+
+
+def test_probe_and_count(indexed_video):
+    meta = probe(indexed_video)
+    assert meta.fps == 10 and meta.frame_count == 50 and meta.codec == "h264"
+    assert meta.rotation == 0 and (meta.width, meta.height) == (64, 48)
+    assert meta.duration == pytest.approx(5.0, abs=0.15)
+    assert count_frames(indexed_video) == 50
+
+
+def test_sequential_and_random_access(indexed_video):
+    with VideoReader(indexed_video) as v:
+        assert len(v) == 50 and v.time(15) == 1.5
+        np.testing.assert_allclose(v.time(np.array([0, 10])), [0.0, 1.0])
+        seq = [(i, _index(f)) for i, f in v.iter_frames()]
+        assert seq == [(i, i) for i in range(50)]
+        for i in [40, 3, 3, 4, 49, 0, 25, 26, 30]:  # backward, repeated, forward jumps
+            assert _index(v.read(i)) == i
+        assert [i for i, _ in v.iter_frames(5, 20, 5)] == [5, 10, 15]
+        with pytest.raises(IndexError):
+            v.read(50)
+
+
+# ------------------------------------------------------------------ broken files
+def test_truncated_video_is_one_clear_error(tmp_path, indexed_video):
+    data = indexed_video.read_bytes()
+    bad = tmp_path / "trunc.mov"
+    bad.write_bytes(data[: len(data) // 2])  # the index (moov) is at the end: gone
+    with pytest.raises(InputError) as e:
+        probe(bad)
+    msg = str(e.value)
+    assert str(bad) in msg and "\n" not in msg and "truncated or corrupt" in msg
+
+
+def test_truncated_faststart_video_decodes_fewer_frames(tmp_path):
+    good = write_test_video(tmp_path / "fs.mov", n_frames=40, faststart=True,
+                            frame_fn=lambda i: np.random.default_rng(i).integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    bad = tmp_path / "fs_trunc.mov"
+    data = good.read_bytes()
+    bad.write_bytes(data[: len(data) // 2])
+    meta = probe(bad)
+    assert meta.frame_count == 40
+    assert 0 < count_frames(bad) < 40  # ingest turns this into an InputError (test_ingest)
+
+
+@pytest.mark.parametrize("content", [b"", b"not a video at all" * 100])
+def test_junk_and_missing(tmp_path, content):
+    p = tmp_path / "junk.mov"
+    p.write_bytes(content)
+    with pytest.raises(InputError, match="junk.mov"):
+        probe(p)
+    with pytest.raises(InputError, match="not found"):
+        probe(tmp_path / "missing.mov")
