@@ -29,6 +29,7 @@ import sys
 import threading
 from pathlib import Path
 
+from labelme import utils as labelme_utils
 from labelme.app import MainWindow
 from PyQt5 import QtCore, QtGui, QtWidgets
 
@@ -104,6 +105,8 @@ class ReviewWindow(MainWindow):
         self.show_frame_action.setShortcut(SHOW_FRAME_SHORTCUT)
         self.show_frame_action.triggered.connect(lambda: self.show_frame_at(self._hover_pos))
         self.save_annotation_action = QtWidgets.QAction("Save annotation.json", self)
+        self.save_annotation_action.setIcon(labelme_utils.new_icon("phosphor/floppy-disk.svg"))
+        self.save_annotation_action.setIconText("Save\nannotation")
         self.save_annotation_action.setShortcut(SAVE_SHORTCUT)
         self.save_annotation_action.setStatusTip("convert the review into the clip's annotation.json")
         self.save_annotation_action.triggered.connect(self.save_annotation)
@@ -222,8 +225,13 @@ class ReviewWindow(MainWindow):
     def _set_pending(self, pending: bool) -> None:
         self._pending = pending
         if getattr(self, "state_label", None) is not None:
-            self.state_label.setText(
-                "annotation.json: unsaved edits (autosaved draft)" if pending else "annotation.json: saved")
+            if pending:
+                text = "annotation.json: unsaved edits (autosaved in review/labelme.json)"
+            elif self.session.paths.annotation.is_file():
+                text = "annotation.json: up to date"
+            else:
+                text = "annotation.json: not written yet"
+            self.state_label.setText(text)
 
     @property
     def pending(self) -> bool:
@@ -238,8 +246,15 @@ class ReviewWindow(MainWindow):
             if not res.ok and not self._confirm_close_unsaved(res):
                 event.ignore()
                 return
+        self.shutdown()
+
+    def shutdown(self) -> None:
+        """Close the viewer and the video; wait for the background loader (a thread still
+        inside OpenCV when the interpreter exits aborts the process)."""
         if self.viewer is not None:
             self.viewer.close()
+        if self._locator_thread is not None:
+            self._locator_thread.join()
         if self._locator is not None:
             self._locator.close()
 
@@ -288,7 +303,13 @@ def run_review(clip_dir, max_side: int | None = None, max_pixels: int | None = N
     win.show()
     win.raise_()
     rc = app.exec_()
+    win.shutdown()
     if not quiet:
-        state = "unsaved edits kept in review/labelme.json" if win.pending else "annotation.json saved"
+        if win.pending:
+            state = "unsaved edits kept in review/labelme.json (reopened next time)"
+        elif session.paths.annotation.is_file():
+            state = f"{session.paths.annotation} is up to date"
+        else:
+            state = "no edits; nothing saved"
         print(f"{session.clip_id}: {state}")
     return int(rc)

@@ -89,6 +89,7 @@ def labelme_config() -> dict:
         "keep_prev": False,
         "with_image_data": False,
         "display_label_popup": True,
+        "shape": {"point_size": 5},  # long pre-annotated lines have many vertices
     }
 
 

@@ -23,9 +23,10 @@ recorded here, the output in ``data_spec/schemas/calibration.schema.json``):
    and above the hood (:func:`estimate_hood` on candidates spread over the clip).
 4. **Key frames**: both lines confident, one on each side of the image centre,
    straight (largest deviation of the polyline from its line fit), meeting in a
-   vanishing point in the plausible range; the lane about as wide (relative to the
-   vanishing point's height above the bottom row) as in the other candidates (else a
-   missed dashed line was replaced by the next line out); and the car's lateral
+   vanishing point in the plausible range; the lane as wide (relative to the
+   vanishing point's height above the bottom row) as the narrowest width that
+   recurs among the candidates (a missed dashed line, replaced by the next line out,
+   makes a pair span two lanes: ``_ego_lane_width``); and the car's lateral
    position in its lane stable over neighbouring candidates (no lane change).
 5. **Per key frame: the paper's procedure.**  Start from yaw = pitch = 0; cast both
    lines into the BEV (ground plane, ``image_from_ego_ground``); yaw = the rotation
@@ -110,16 +111,16 @@ class CalibrationConfig:
     max_yaw_rate_deg_s: float = 2.5  # ... on a straight path: |net heading change| / time over the window
     yaw_rate_window_s: float = 1.0  # +- this many seconds (the GPS heading is noisy: see _window_yaw_rate)
     candidate_step: int = 4  # frames at least between candidates (x264's default GOP has a P-frame every 4)
-    decode_budget: float = 0.06  # at most this fraction of the clip's frames is decoded (B-frames are skipped)
+    decode_budget: float = 0.08  # at most this fraction of the clip's frames is decoded (B-frames are skipped)
     max_candidates: int = 16  # at most this many candidates are examined, spread over the GOPs
     max_key_frames: int = 40  # with a lanes file (nothing to decode): stop after this many line pairs
     min_key_frames: int = 5  # fewer: the clip is rejected (no_key_frames)
     # key frames
     min_line_confidence: float = 0.3  # both ego lines at least this confident
-    max_sagitta_px: float = 2.0  # a line's largest deviation from a straight fit (px at 1280 width)
+    max_sagitta_px: float = 3.0  # a line's largest deviation from a straight fit (px at 1280 width)
     heading_correction: bool = True  # remove the car's heading in its lane (lateral drift) from the yaw
     heading_window_s: float = 1.5  # ... fitted over key frames within +- this many seconds
-    heading_min_span_m: float = 8.0  # ... covering at least this distance
+    heading_min_span_m: float = 4.0  # ... covering at least this distance
     max_width_deviation: float = 0.15  # a pair's lane width (image estimate) this far off the median: not the ego lane
     max_lateral_rate: float = 0.12  # lane widths per second the car may drift in its lane
     lateral_window_s: float = 1.5  # neighbouring candidates within +- this many seconds
@@ -644,6 +645,25 @@ def _line_pair(frame: FrameLanes, size, cfg: CalibrationConfig, counts: dict):
     return ll, lr, conf, lateral, width_ratio
 
 
+def _ego_lane_width(rho: np.ndarray, tol: float) -> np.ndarray:
+    """(N,) bool: the pairs whose width ``rho`` (lane width / camera height, image
+    estimate) belongs to the ego lane.
+
+    The ego lane is the *narrowest* width that recurs: the detector takes the innermost
+    line on each side, so a missed line only ever makes a pair wider (it spans two
+    lanes).  The reference is the smallest width that at least a third of the pairs
+    (and 2) share within ``tol``; the pairs within ``tol`` of the median of those are kept.
+    """
+    need = max(2, int(math.ceil(len(rho) / 3.0)))
+    for r0 in np.sort(rho):
+        near = np.abs(rho / r0 - 1.0) <= tol
+        if near.sum() >= need:
+            ref = float(np.median(rho[near]))
+            return np.abs(rho / ref - 1.0) <= tol
+    ref = float(np.median(rho))
+    return np.abs(rho / ref - 1.0) <= tol
+
+
 def _lateral_stable(items, fps: float, cfg: CalibrationConfig) -> list[bool]:
     """Per candidate (index, lateral offset in lane widths): False when a neighbour within
     +-``lateral_window_s`` saw the car elsewhere in its lane than a drift of
@@ -848,9 +868,7 @@ def calibrate(
     # is not the ego lane (a missed dashed line replaced by the next line out)
     pairs.sort(key=lambda p: p[0])
     if len(pairs) >= 3:
-        rho = np.array([p[5] for p in pairs])
-        med = float(np.median(rho))
-        keep = np.abs(rho / med - 1.0) <= cfg.max_width_deviation
+        keep = _ego_lane_width(np.array([p[5] for p in pairs]), cfg.max_width_deviation)
         counts["lane_width_outlier"] = int((~keep).sum())
         pairs = [p for p, k in zip(pairs, keep) if k]
     # lateral stability (lane changes) over neighbouring candidates

@@ -116,7 +116,9 @@ class ClipDir:
 
     def is_up_to_date(self, name: str, stage: str, config: Any, inputs: dict, outputs: tuple[str, ...] = ()) -> bool:
         """True when ``name`` exists with a record of the same stage, config and inputs,
-        and every extra output file in ``outputs`` exists."""
+        and every extra output file in ``outputs`` exists and still has the
+        fingerprint recorded under ``produced_by.outputs`` (so a file damaged or
+        replaced after a crash is rebuilt)."""
         if not self.exists(name) or any(not self.exists(o) for o in outputs):
             return False
         try:
@@ -124,11 +126,17 @@ class ClipDir:
             new = self.make_record(stage, config, inputs)
         except (InputError, AttributeError):
             return False
+        recorded = old.get("outputs") or {}
+        try:
+            outputs_ok = all(file_fingerprint(self.path(o)) == recorded[o] for o in outputs if o in recorded)
+        except OSError:
+            return False
         return (
             old.get("stage") == stage
             and old.get("bddmap_version") == __version__
             and old.get("config_hash") == new["config_hash"]
             and old.get("inputs") == new["inputs"]
+            and outputs_ok
         )
 
     # ------------------------------------------------------------------ reports

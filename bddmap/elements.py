@@ -64,7 +64,7 @@ class ElementsConfig:
     link_lateral: float = 0.35  # m: largest sideways miss when extending a piece across a gap
     link_angle_deg: float = 12.0  # largest angle between a piece and the gap it jumps
     double_max_sep: float = 0.5  # m: two parallel lines this close are one double line ...
-    double_min_width: float = 0.42  # m: ... and so is one painted band at least this wide (two merged lines)
+    double_dip: float = 0.1  # ... and so is one painted band whose mean grey across dips this much between two peaks
     min_divider_length: float = 4.0  # m: shorter instances are dropped
     solid_coverage: float = 0.6  # painted fraction of its length above which a line is solid
     # ---- boundaries

@@ -11,6 +11,8 @@ evidence lies exactly on ``pixelmap.png``), and three things are measured per pi
   than the square (lane lines 0.1-0.25 m, zebra stripes 0.4-0.6 m) pass; the
   relative term keeps the test fair in shadows.
 * **yellow**: paint whose red minus blue exceeds ``yellow_rb``.
+* **grey**: the plain grey level (its mean across a line tells a double line from a
+  single one);
 * **background**: the opening itself (the ground with its paint removed) and its
   chroma ``max(|B - G|, |R - G|)``; the road surface is classified from their means
   at the end of the clip (``bddmap.elements_vector.road_mask``).
@@ -37,7 +39,8 @@ from .geometry import PixelmapGrid
 from .pixelmap import IpmFootprint, warp_frame
 
 #: Channels of the accumulator: (name, dtype); sums are float32, counts uint16 (saturating).
-CHANNELS = (("visits", np.uint16), ("paint", np.uint16), ("yellow", np.uint16), ("bg", np.float32), ("chroma", np.float32))
+CHANNELS = (("visits", np.uint16), ("paint", np.uint16), ("yellow", np.uint16), ("bg", np.float32), ("chroma", np.float32),
+            ("gray", np.float32))
 
 
 def grid_from_world(resolution: float) -> np.ndarray:
@@ -57,6 +60,7 @@ class FrameEvidence:
     yellow: np.ndarray  # (h, w) bool
     bg: np.ndarray  # (h, w) float32 mean grey of the paint-free ground
     chroma: np.ndarray  # (h, w) float32 mean chroma of the smoothed frame
+    gray: np.ndarray  # (h, w) float32 grey of the frame (not smoothed: resolves double lines)
 
 
 def detect_frame(frame: np.ndarray, pose, fp: IpmFootprint, cfg) -> FrameEvidence | None:
@@ -90,9 +94,11 @@ def detect_frame(frame: np.ndarray, pose, fp: IpmFootprint, cfg) -> FrameEvidenc
     rb = cv2.subtract(r, b)
     yellow = paint & (rb > cfg.yellow_rb)
     chroma = cv2.max(cv2.absdiff(b, g), cv2.absdiff(r, g))
+    raw = cv2.cvtColor(patch, cv2.COLOR_BGR2GRAY)
     if f == 1:
         visit = valid_e > 0
-        return FrameEvidence(r0, c0, visit, paint, yellow, bg.astype(np.float32), chroma.astype(np.float32))
+        return FrameEvidence(r0, c0, visit, paint, yellow, bg.astype(np.float32), chroma.astype(np.float32),
+                             raw.astype(np.float32))
     H, W = valid_e.shape
     sh = (H // f, f, W // f, f)
     visit = valid_e.reshape(sh).min(axis=(1, 3)) > 0
@@ -104,6 +110,7 @@ def detect_frame(frame: np.ndarray, pose, fp: IpmFootprint, cfg) -> FrameEvidenc
         yellow=yellow.reshape(sh).any(axis=(1, 3)) & visit,
         bg=cv2.resize(bg, (W // f, H // f), interpolation=cv2.INTER_AREA).astype(np.float32),
         chroma=cv2.resize(chroma, (W // f, H // f), interpolation=cv2.INTER_AREA).astype(np.float32),
+        gray=cv2.resize(raw, (W // f, H // f), interpolation=cv2.INTER_AREA).astype(np.float32),
     )
 
 
@@ -134,7 +141,7 @@ class EvidenceGrid:
         T = self.tile
         r_lo, r_hi = ev.row0 + int(rows[0]), ev.row0 + int(rows[-1])
         c_lo, c_hi = ev.col0 + int(cols[0]), ev.col0 + int(cols[-1])
-        src = {"visits": ev.visit, "paint": ev.paint, "yellow": ev.yellow, "bg": ev.bg, "chroma": ev.chroma}
+        src = {"visits": ev.visit, "paint": ev.paint, "yellow": ev.yellow, "bg": ev.bg, "chroma": ev.chroma, "gray": ev.gray}
         for tr in range(r_lo // T, r_hi // T + 1):
             for tc in range(c_lo // T, c_hi // T + 1):
                 gr0, gr1 = max(tr * T, r_lo), min((tr + 1) * T - 1, r_hi)
@@ -149,7 +156,7 @@ class EvidenceGrid:
                     a = t[name][ts]
                     inc = (src[name][ps] & m) & (a < 65535)
                     a += inc.astype(np.uint16)
-                for name in ("bg", "chroma"):
+                for name in ("bg", "chroma", "gray"):
                     a = t[name][ts]
                     a += np.where(m, src[name][ps], np.float32(0))
         e = self.extent
@@ -166,10 +173,10 @@ class EvidenceGrid:
     def dense(self, min_visits: int = 1) -> dict[str, np.ndarray]:
         """Per-cell rasters of the written extent (uint8 each, 1 byte per cell):
         ``seen`` (visits >= min_visits), ``paint`` and ``yellow`` (vote ratios x 255),
-        ``bg`` and ``chroma`` (means), ``visits`` (clipped to 255)."""
+        ``bg``, ``chroma`` and ``gray`` (means), ``visits`` (clipped to 255)."""
         r0, r1, c0, c1 = self.extent
         H, W = r1 - r0 + 1, c1 - c0 + 1
-        out = {k: np.zeros((H, W), np.uint8) for k in ("seen", "paint", "yellow", "bg", "chroma", "visits")}
+        out = {k: np.zeros((H, W), np.uint8) for k in ("seen", "paint", "yellow", "bg", "chroma", "gray", "visits")}
         T = self.tile
         for (tr, tc), t in self.tiles.items():
             gr0, gc0 = tr * T, tc * T
@@ -187,6 +194,7 @@ class EvidenceGrid:
             out["yellow"][os_] = np.round(255.0 * t["yellow"][ts] / np.maximum(t["paint"][ts], 1)).astype(np.uint8)
             out["bg"][os_] = np.clip(np.round(t["bg"][ts] / nz), 0, 255).astype(np.uint8)
             out["chroma"][os_] = np.clip(np.round(t["chroma"][ts] / nz), 0, 255).astype(np.uint8)
+            out["gray"][os_] = np.clip(np.round(t["gray"][ts] / nz), 0, 255).astype(np.uint8)
         return out
 
     @property

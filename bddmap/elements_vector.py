@@ -43,6 +43,7 @@ from shapely.geometry import LineString, Polygon
 from .annotation import Element
 
 BIN_M = 0.5  # m of geodesic length per centre-line vertex of a piece
+STRAIGHT_M = 6.0  # m: pieces up to this long are straight segments (principal axis of their cells)
 
 
 # =========================================================================== helpers
@@ -158,9 +159,25 @@ def paint_pieces(paint: np.ndarray, grid, min_area_cells: int):
         cx = np.bincount(b, weights=xy[idx, 0], minlength=nb)[ok] / cnt[ok]
         cy = np.bincount(b, weights=xy[idx, 1], minlength=nb)[ok] / cnt[ok]
         line = np.c_[cx, cy]
-        # extend the ends to the extreme cells (bin means sit ~BIN_M/2 inside)
-        e0, e1 = xy[idx[np.argmin(s)]], xy[idx[np.argmax(s)]]
-        line = np.vstack([e0, line, e1]) if len(line) >= 2 else np.vstack([e0, e1])
+        pts = xy[idx]
+        if s.max() <= STRAIGHT_M or len(line) < 4:
+            # short piece (a dash): a straight segment along the principal axis
+            c = pts.mean(axis=0)
+            u, sv, vt = np.linalg.svd(pts - c, full_matrices=False)
+            t = vt[0]
+            if len(line) >= 2 and float(t @ (line[-1] - line[0])) < 0:
+                t = -t
+            pr = (pts - c) @ t
+            line = np.vstack([c + pr.min() * t, c + pr.max() * t])
+        else:
+            # extend the ends along the line to the extreme cells (bin means sit ~BIN_M/2 inside)
+            ends = []
+            for end, nb_ in ((line[0], line[min(2, len(line) - 1)]), (line[-1], line[max(-3, -len(line))])):
+                t = end - nb_
+                t /= max(np.hypot(*t), 1e-9)
+                reach = float(((pts - end) @ t).max())
+                ends.append(end + max(reach, 0.0) * t)
+            line = np.vstack([ends[0], line, ends[1]])
         length = float(_arclen(line)[-1])
         area = len(idx) * res * res
         pieces.append({
@@ -267,9 +284,14 @@ def link_pieces(lines: list[np.ndarray], cfg, obstacles=()) -> list[list[tuple[i
         v = ends[b] - ends[a]
         g = float(np.hypot(*v))
         ta, tb = tang[a], tang[b]
-        if g < 1e-6:
-            if float(ta @ -tb) > cos_max:
-                cands.append((0.0, a, b))
+        if g < 1.5:
+            # touching ends: the gap's own direction is noise; the pieces must continue
+            # each other (anti-parallel outward tangents, b close to a's line)
+            mid = ta - tb
+            mid /= max(np.hypot(*mid), 1e-12)
+            miss = abs(float(v[0] * mid[1] - v[1] * mid[0]))
+            if float(ta @ -tb) > cos_max and miss <= cfg.link_lateral:
+                cands.append((miss, a, b))
             continue
         u = v / g
         if float(ta @ u) < cos_max or float(tb @ -u) < cos_max:
@@ -355,7 +377,7 @@ def road_like(d: dict, paint: np.ndarray, path_cells: np.ndarray, cfg) -> tuple[
         th = float(np.clip(th, asphalt * 1.12, asphalt * 1.8))
         info["asphalt_grey"] = round(asphalt, 1)
     info["road_threshold"] = round(float(th), 1)
-    return (grey & (bg < th)) | (paint & seen), info
+    return grey & (bg < th), info
 
 
 def _inside(cells: np.ndarray, shape) -> np.ndarray:
@@ -368,8 +390,9 @@ def _inside(cells: np.ndarray, shape) -> np.ndarray:
 def edge_bands(r0: np.ndarray, grid, lines: list[np.ndarray], cfg) -> tuple[list[Polygon], list[dict]]:
     """Areas beyond the road's outermost solid lines that cannot be road.
 
-    A solid line is an edge line when the road-like cells continue on one side of it
-    (>= 70 % of stations at 1.5-3.5 m) and not on the other (<= 50 %).  Its shoulder
+    ``r0`` are the road-like cells or paint.  A solid line is an edge line when they
+    continue on one side of it (>= 70 % of its stations at 1.0-2.2 m) and not on the
+    other (<= 30 %).  Its shoulder
     width is the median distance from the line to the first non-road cell on the outer
     side; everything from ``shoulder + 0.3 m`` to ``+ 8 m`` beyond the line (its ends
     trimmed by 6 m, where junction corners begin) is excluded from the road, which cuts
@@ -385,10 +408,10 @@ def edge_bands(r0: np.ndarray, grid, lines: list[np.ndarray], cfg) -> tuple[list
         frac = {}
         for side in (1, -1):
             ok = np.ones(len(q), bool)
-            for off in (1.5, 2.5, 3.5):
+            for off in (1.0, 1.6, 2.2):
                 ok &= _sample_mask(r0, grid, q + side * off * n)
             frac[side] = float(ok.mean())
-        side = 1 if frac[-1] >= 0.7 and frac[1] <= 0.5 else (-1 if frac[1] >= 0.7 and frac[-1] <= 0.5 else 0)
+        side = 1 if frac[-1] >= 0.7 and frac[1] <= 0.3 else (-1 if frac[1] >= 0.7 and frac[-1] <= 0.3 else 0)
         if side == 0:
             continue
         offs = np.arange(0.1, cfg.shoulder_max + 1e-9, 0.1)
@@ -516,17 +539,54 @@ def _sample_mask(mask: np.ndarray, grid, xy: np.ndarray) -> np.ndarray:
     return out
 
 
-def _both_sides(mask: np.ndarray, grid, line: np.ndarray, off: float) -> float:
-    """Fraction of points of ``line`` with ``mask`` set at +-``off`` m on both sides."""
+def _inside_fraction(mask: np.ndarray, grid, line: np.ndarray) -> float:
+    """Fraction of the stations (every 0.5 m) of ``line`` on ``mask``."""
     q = resample_polyline(line, 0.5)
-    if len(q) < 2:
-        return 0.0
+    return float(_sample_mask(mask, grid, q).mean()) if len(q) else 0.0
+
+
+def cross_profile(img: np.ndarray, valid: np.ndarray, grid, line: np.ndarray, half: float = 0.5, step: float = 0.05):
+    """Mean of ``img`` across ``line`` at offsets -half..half (m, left positive) over its
+    stations every 0.5 m that lie on ``valid`` cells; (offsets, profile) or None."""
+    q = resample_polyline(line, 0.5)
+    if len(q) < 3:
+        return None
     t = np.gradient(q, axis=0)
     t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
     n = np.c_[-t[:, 1], t[:, 0]]
-    a = _sample_mask(mask, grid, q + off * n)
-    b = _sample_mask(mask, grid, q - off * n)
-    return float(np.mean(a & b))
+    offs = np.arange(-half, half + 1e-9, step)
+    pts = q[None, :, :] + offs[:, None, None] * n[None, :, :]
+    c = _cells(grid, pts.reshape(-1, 2)).astype(np.float32)
+    vals = cv2.remap(img, c[:, 0].reshape(1, -1), c[:, 1].reshape(1, -1), cv2.INTER_LINEAR, borderValue=-1)[0]
+    ok_c = cv2.remap(valid.astype(np.float32), c[:, 0].reshape(1, -1), c[:, 1].reshape(1, -1), cv2.INTER_NEAREST,
+                     borderValue=0)[0]
+    vals = vals.reshape(len(offs), len(q))
+    ok = (ok_c.reshape(len(offs), len(q)) > 0).all(axis=0)
+    if ok.sum() < 3:
+        return None
+    return offs, vals[:, ok].mean(axis=1)
+
+
+def double_dip(offs: np.ndarray, prof: np.ndarray, min_sep: float = 0.15, max_sep: float = 0.5) -> float:
+    """Depth (0..1) of the dip between the two brightest peaks of a cross profile, relative
+    to the weaker peak above the background (the profile's ends); 0 when single-peaked."""
+    n = len(prof)
+    bg = float(np.median(np.r_[prof[:3], prof[-3:]]))
+    i1 = int(np.argmax(prof))
+    best = 0.0
+    for j in range(1, n - 1):
+        if not (prof[j] >= prof[j - 1] and prof[j] >= prof[j + 1]):
+            continue
+        sep = abs(offs[j] - offs[i1])
+        if sep < min_sep or sep > max_sep:
+            continue
+        lo, hi = sorted((i1, j))
+        valley = float(prof[lo : hi + 1].min())
+        weak = float(min(prof[i1], prof[j]))
+        if weak - bg <= 10.0:
+            continue
+        best = max(best, (weak - valley) / (weak - bg))
+    return best
 
 
 def _merge_doubles(items: list[dict], cfg) -> list[dict]:
@@ -601,33 +661,40 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
             "line": line, "length": L, "painted": painted, "width": width,
             "support": float(d["paint"][rows, cols].mean() / 255.0),
             "yellow_votes": float(yellow_map[rows, cols].sum()), "paint_votes": float(len(rows)),
-            "double": width >= cfg.double_min_width and painted >= 5.0, "pieces": len(ch),
+            "double": False, "pieces": len(ch),
         })
     items = _merge_doubles(items, cfg)
     r0, rinfo = road_like(d, paint, path_cells, cfg)
     stats.update(rinfo)
     solid_lines = [it["line"] for it in items
                    if it["painted"] >= 5.0 and it["painted"] / it["length"] >= cfg.solid_coverage]
-    bands, binfo = edge_bands(r0, g, solid_lines, cfg)
+    bands, binfo = edge_bands(r0 | paint, g, solid_lines, cfg)
     stats["edge_lines"] = binfo
     road = road_mask(r0, _fill_polys(r0.shape, g, bands), path_cells, cfg, res)
     stats["road_m2"] = round(float(road.sum()) * res * res, 1)
-    road_wide = cv2.dilate(road, _disk(0.2 / res))
+    road_core = cv2.erode(road, _disk(0.2 / res))
+    gray = d["gray"].astype(np.float32)
     elements: list[tuple[str, object, dict, float]] = []
     n_off_road = 0
     for it in items:
         if it["length"] < cfg.min_divider_length:
             continue
-        if _both_sides(road_wide, g, it["line"], 0.45) < 0.5:
+        if _inside_fraction(road_core, g, it["line"]) < 0.6:
             n_off_road += 1
             import os
             if os.environ.get("BDDMAP_DEBUG_OFFROAD"):
-                print("off-road", round(it["length"], 1), np.round(it["line"][[0, -1]], 1).tolist(), round(_both_sides(road_wide, g, it["line"], 0.45), 2))
+                print("off-road", round(it["length"], 1), np.round(it["line"][[0, -1]], 1).tolist(), round(_inside_fraction(road_core, g, it["line"]), 2))
             continue
         cov = it["painted"] / it["length"]
+        line = smooth_polyline(it["line"], cfg.smooth_sigma, cfg.vertex_spacing)
+        dip = None
+        if cov >= cfg.solid_coverage and not it["double"]:
+            pr = cross_profile(gray, seen, g, line)
+            if pr is not None:
+                dip = double_dip(*pr)
+                it["double"] = dip >= cfg.double_dip
         style = "double" if it["double"] else ("solid" if cov >= cfg.solid_coverage else "dashed")
         yel = it["yellow_votes"] / max(it["paint_votes"], 1.0)
-        line = smooth_polyline(it["line"], cfg.smooth_sigma, cfg.vertex_spacing)
         attrs = {"style": style, "color": "yellow" if yel >= 0.5 else "white", "coverage": round(cov, 3),
                  "width": round(min(it["width"], 1.0), 3), "pieces": it["pieces"], "length_m": round(it["length"], 2)}
         conf = _confidence(it["length"], it["support"] * (1.0 if style != "dashed" else 1.0), 12.0)

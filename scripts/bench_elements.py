@@ -46,7 +46,7 @@ def make_clip(root: Path, seed: int, scenario: str, duration: float, size: tuple
     return r.clip_id
 
 
-def run_clip(root: Path, cid: str, force: bool) -> dict:
+def run_clip(root: Path, cid: str, force: bool, redo_elements: bool = False) -> dict:
     from bddmap import elements, pixelmap
     from bddmap.clipdir import ClipDir
     from bddmap.elements_eval import seen_area, truth_clip_folder, truth_in_area
@@ -59,7 +59,7 @@ def run_clip(root: Path, cid: str, force: bool) -> dict:
     t0 = time.perf_counter()
     pm = pixelmap.run_stage(tclip, force=force)
     t1 = time.perf_counter()
-    el = elements.run_stage(tclip, force=force)
+    el = elements.run_stage(tclip, force=force or redo_elements)
     t2 = time.perf_counter()
     out["true"] = {"pixelmap_s": tclip.load_json("reports/pixelmap.json").get("seconds"),
                    "elements_s": el.report.get("seconds"), "skipped": [pm.skipped, el.skipped],
@@ -73,6 +73,8 @@ def run_clip(root: Path, cid: str, force: bool) -> dict:
                      clip_dir=root / "clips" / cid, force=force)
     out["estimated"] = {"status": r.status, "reason": r.reason, "stages": r.stages}
     clip = ClipDir(root / "clips" / cid)
+    if r.status == "accepted" and redo_elements and not force:
+        elements.run_stage(clip, force=True)
     if r.status == "accepted" and clip.exists("elements"):
         out["pred_est"] = load_annotation(clip.path("elements"))
         rep = {k: clip.load_json(f"reports/{k}.json").get("seconds") for k in ("pixelmap", "elements")}
@@ -103,6 +105,7 @@ def main() -> int:
     ap.add_argument("--scenarios", default=",".join(SCENARIOS), help="cycled over the clips")
     ap.add_argument("--workdir", type=Path, default=None, help="keep the clips here (default: a temp folder); reused")
     ap.add_argument("--force", action="store_true", help="redo every stage")
+    ap.add_argument("--redo-elements", action="store_true", help="redo the elements stage only")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     args = ap.parse_args()
     size = tuple(int(v) for v in args.size.lower().split("x"))
@@ -116,7 +119,7 @@ def main() -> int:
         root = work / f"{sc}-{seed}"
         t = time.perf_counter()
         cid = make_clip(root, seed, sc, args.duration, size)
-        r = run_clip(root, cid, args.force)
+        r = run_clip(root, cid, args.force, args.redo_elements)
         r["scenario"], r["seed"] = sc, seed
         runs.append(r)
         per = chamfer_ap(r["pred_true"].elements, r["truth"].elements)

@@ -27,3 +27,18 @@ def test_paths(tmp_path):
     assert clip.path("reports/x.json") == tmp_path / "reports/x.json"
     clip.save_report("ingest", {"seconds": 1.0})
     assert (tmp_path / "reports" / "ingest.json").is_file()
+
+
+def test_damaged_output_is_stale(tmp_path):
+    from bddmap.clipdir import file_fingerprint
+
+    src = tmp_path / "in.bin"
+    src.write_bytes(b"x")
+    clip = ClipDir(tmp_path / "clip").ensure()
+    clip.path("pixelmap").write_bytes(b"png-bytes")
+    rec = clip.make_record("pixelmap", {}, {"video": src})
+    rec["outputs"] = {"pixelmap": file_fingerprint(clip.path("pixelmap"))}
+    clip.save_json("pixelmap_meta", {}, rec)
+    assert clip.is_up_to_date("pixelmap_meta", "pixelmap", {}, {"video": src}, outputs=("pixelmap",))
+    clip.path("pixelmap").write_bytes(b"half")  # a file replaced or cut short after a crash
+    assert not clip.is_up_to_date("pixelmap_meta", "pixelmap", {}, {"video": src}, outputs=("pixelmap",))

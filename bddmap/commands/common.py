@@ -38,3 +38,13 @@ def size_wxh(text: str) -> tuple[int, int]:
 
 def existing_path(text: str) -> Path:
     return Path(text)
+
+
+def positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {text!r}")
+    return v
