@@ -19,7 +19,11 @@ for ``pixelmap.png`` would be the georeference ``pixelmap.json``),
 ``current_label_file_path`` and ``delete_file`` (LabelMe's "delete label file" would
 otherwise delete ``pixelmap.json``), and ``closeEvent`` (save on close).  Actions that
 would open other images or save elsewhere are hidden.  Written against labelme 6.3.1
-(``pyproject.toml`` pins it); ``tests/test_review_gui.py`` checks the hooks.
+(``pyproject.toml`` pins it); besides those methods it touches these 6.3.1 internals:
+``_canvas_widgets.canvas`` (its ``menus[0]``, ``mouse_moved``, ``scale``, ``pixmap``),
+``_actions`` (to hide actions), ``_docks.file_dock``, ``_menus.file`` and
+``_label_file_path``; ``tests/test_review_gui.py`` exercises every one of them,
+including that ``logic.image_from_widget`` equals the canvas's own mapping.
 """
 
 from __future__ import annotations
@@ -130,7 +134,7 @@ class ReviewWindow(MainWindow):
         canvas.mouse_moved.connect(self._on_mouse_moved)
         self.state_label = QtWidgets.QLabel()
         self.statusBar().addPermanentWidget(self.state_label)
-        self._set_pending(False)
+        self._set_pending(self.session.recovered)
         for note in self.session.notes:
             self.show_status_message(note, 10000)
 

@@ -360,6 +360,7 @@ class ReviewSession:
     image: Path  # the image LabelMe shows
     opened_from: str  # "review/labelme.json" | "annotation.json" | "elements.json" | "empty"
     notes: list[str] = field(default_factory=list)
+    recovered: bool = False  # the draft holds edits not yet in annotation.json
 
     @property
     def labelme_path(self) -> Path:
@@ -436,7 +437,7 @@ def open_review(clip_dir, max_side: int = DEFAULT_MAX_SIDE, max_pixels: int = DE
     base_mtime = paths.annotation.stat().st_mtime if paths.annotation.is_file() else -math.inf
 
     ann, opened_from = base, base_name
-    reuse_draft = False
+    reuse_draft = recovered = False
     if paths.labelme.is_file():
         draft, draft_ann, problem = None, None, None
         try:
@@ -454,19 +455,20 @@ def open_review(clip_dir, max_side: int = DEFAULT_MAX_SIDE, max_pixels: int = DE
             opened_from = "review/labelme.json" if same_grid else base_name
         elif newer and draft_ann is not None:
             ann, opened_from = draft_ann, "review/labelme.json"
-            reuse_draft = same_grid
+            reuse_draft, recovered = same_grid, True
             notes.append("recovered edits not yet saved to annotation.json from review/labelme.json")
             if not same_grid:
                 kept = backup(paths.labelme, paths.history, "labelme")
                 notes.append(f"the draft was drawn on another grid; carried over (original kept as {kept.relative_to(clip.root)})")
         elif newer and same_grid and problem is not None and draft is not None and isinstance(draft.get("shapes"), list):
-            reuse_draft, opened_from = True, "review/labelme.json"
+            reuse_draft = recovered = True
+            opened_from = "review/labelme.json"
             notes.append(f"recovered review/labelme.json; it does not convert yet ({problem})")
         else:
             kept = backup(paths.labelme, paths.history, "labelme")
             why = problem or "annotation.json is newer"
             notes.append(f"set aside review/labelme.json ({why}); kept as {kept.relative_to(clip.root)}")
-    session = ReviewSession(paths, pm.clip_id, pm.geo_origin, view, image, opened_from, notes)
+    session = ReviewSession(paths, pm.clip_id, pm.geo_origin, view, image, opened_from, notes, recovered)
     if not reuse_draft:
         write_draft(session, _labelme_document(ann, view, image, paths.review_dir, opened_from))
     return session

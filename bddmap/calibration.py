@@ -120,7 +120,7 @@ class CalibrationConfig:
     max_sagitta_px: float = 3.0  # a line's largest deviation from a straight fit (px at 1280 width)
     heading_correction: bool = True  # remove the car's heading in its lane (lateral drift) from the yaw
     heading_window_s: float = 1.5  # ... fitted over key frames within +- this many seconds
-    heading_min_span_m: float = 4.0  # ... covering at least this distance
+    heading_min_span_m: float = 8.0  # ... covering at least this distance (shorter: too noisy)
     max_width_deviation: float = 0.15  # a pair's lane width (image estimate) this far off the median: not the ego lane
     max_lateral_rate: float = 0.12  # lane widths per second the car may drift in its lane
     lateral_window_s: float = 1.5  # neighbouring candidates within +- this many seconds
@@ -783,7 +783,7 @@ def calibrate(
     good = candidate_mask(trajectory, cfg, max(n_frames, 1))
     counts["good_trajectory_frames"] = int(good.sum())
     hood_v = None
-    pairs = []  # (index, ll, lr, conf, lateral)
+    pairs = []  # (index, left line, right line, confidence, lateral offset, width ratio)
     decoded = 0
     examined = 0
     t_detect = 0.0

@@ -60,6 +60,7 @@ class ElementsConfig:
     paint_ratio: float = 0.35  # a cell is paint when painted in this fraction of the frames that saw it
     min_piece_length: float = 0.6  # m: shorter paint pieces are dropped (specks)
     # ---- dividers
+    link_min_piece: float = 2.0  # m: pieces at least this long are linked; shorter ones join the line they lie on
     link_gap: float = 12.0  # m: largest gap between pieces of one line (dash gaps, occlusions)
     link_lateral: float = 0.35  # m: largest sideways miss when extending a piece across a gap
     link_angle_deg: float = 12.0  # largest angle between a piece and the gap it jumps
@@ -69,7 +70,7 @@ class ElementsConfig:
     solid_coverage: float = 0.6  # painted fraction of its length above which a line is solid
     # ---- boundaries
     road_chroma: float = 14.0  # road surface is grey: chroma below this
-    road_open: float = 1.5  # m: radius of the opening that cuts leaks out of the road surface
+    road_open: float = 1.0  # m: radius of the opening that smooths the road surface (cuts thin leaks)
     shoulder_max: float = 1.2  # m: road beyond the outermost solid line reaches at most this far
     min_boundary_length: float = 4.0  # m
     # ---- crossings

@@ -113,15 +113,15 @@ def paint_pieces(paint: np.ndarray, grid, min_area_cells: int):
     N = len(rr)
     if N == 0:
         return lab, []
-    node = np.full(lab.shape, -1, np.int64)
-    node[rr, cc] = np.arange(N)
+    node = np.full(lab.shape, -1, np.int32)
+    node[rr, cc] = np.arange(N, dtype=np.int32)
     H, W = lab.shape
     src, dst, wts = [], [], []
     for dr, dc, w in ((0, 1, 1.0), (1, 0, 1.0), (1, 1, math.sqrt(2)), (1, -1, math.sqrt(2))):
         r2, c2 = rr + dr, cc + dc
         ok = (r2 < H) & (c2 >= 0) & (c2 < W)
         b = np.full(N, -1, np.int64)
-        b[ok] = node[r2[ok], c2[ok]]
+        b[ok] = node[r2[ok], c2[ok]].astype(np.int64)
         m = b >= 0
         src.append(np.nonzero(m)[0])
         dst.append(b[m])
@@ -377,7 +377,10 @@ def road_like(d: dict, paint: np.ndarray, path_cells: np.ndarray, cfg) -> tuple[
         th = float(np.clip(th, asphalt * 1.12, asphalt * 1.8))
         info["asphalt_grey"] = round(asphalt, 1)
     info["road_threshold"] = round(float(th), 1)
-    return grey & (bg < th), info
+    dark = bg < th
+    # paint on the road (its paint-free ground is dark), with the colour halo of yellow lines
+    near_paint = cv2.dilate(paint.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    return (grey | near_paint) & dark & seen, info
 
 
 def _inside(cells: np.ndarray, shape) -> np.ndarray:
@@ -387,16 +390,20 @@ def _inside(cells: np.ndarray, shape) -> np.ndarray:
     return pc[ok]
 
 
-def edge_bands(r0: np.ndarray, grid, lines: list[np.ndarray], cfg) -> tuple[list[Polygon], list[dict]]:
+def edge_bands(r0: np.ndarray, grid, lines: list[np.ndarray], cfg, crossings=()) -> tuple[list[Polygon], list[dict]]:
     """Areas beyond the road's outermost solid lines that cannot be road.
 
     ``r0`` are the road-like cells or paint.  A solid line is an edge line when they
     continue on one side of it (>= 70 % of its stations at 1.0-2.2 m) and not on the
-    other (<= 30 %).  Its shoulder
+    other (<= 50 %).  Its shoulder
     width is the median distance from the line to the first non-road cell on the outer
     side; everything from ``shoulder + 0.3 m`` to ``+ 8 m`` beyond the line (its ends
     trimmed by 6 m, where junction corners begin) is excluded from the road, which cuts
     off shadows on the sidewalk that look like asphalt."""
+    import shapely
+    from shapely.ops import substring
+
+    crossings = shapely.STRtree(list(crossings)) if len(crossings) else None
     bands, info = [], []
     for line in lines:
         q = resample_polyline(line, 1.0)
@@ -411,7 +418,7 @@ def edge_bands(r0: np.ndarray, grid, lines: list[np.ndarray], cfg) -> tuple[list
             for off in (1.0, 1.6, 2.2):
                 ok &= _sample_mask(r0, grid, q + side * off * n)
             frac[side] = float(ok.mean())
-        side = 1 if frac[-1] >= 0.7 and frac[1] <= 0.3 else (-1 if frac[1] >= 0.7 and frac[-1] <= 0.3 else 0)
+        side = 1 if frac[-1] >= 0.7 and frac[1] <= 0.5 else (-1 if frac[1] >= 0.7 and frac[-1] <= 0.5 else 0)
         if side == 0:
             continue
         offs = np.arange(0.1, cfg.shoulder_max + 1e-9, 0.1)
@@ -423,13 +430,20 @@ def edge_bands(r0: np.ndarray, grid, lines: list[np.ndarray], cfg) -> tuple[list
         if len(w) < 0.3 * len(q):
             continue
         shoulder = float(np.median(w))
-        L = LineString(line)
-        trim = 6.0
-        if L.length <= 2 * trim + 2.0:
+        # at a junction (a crossing near the end) the corner begins before the line ends:
+        # trim the band there; elsewhere extend it a little (bridges gaps between pieces)
+        ext = []
+        for end, t_out in ((q[0], -t[0]), (q[-1], t[-1])):
+            near_junction = crossings is not None and len(crossings.query(shapely.points(end), predicate="dwithin",
+                                                                          distance=12.0))
+            ext.append(-6.0 if near_junction else 2.0)
+        ends0 = q[0] - t[0] * max(ext[0], 0.0)
+        ends1 = q[-1] + t[-1] * max(ext[1], 0.0)
+        L = LineString(np.vstack([ends0, line, ends1]))
+        a, b = max(-ext[0], 0.0), L.length - max(-ext[1], 0.0)
+        if b - a < 2.0:
             continue
-        from shapely.ops import substring
-
-        core = substring(L, trim, L.length - trim)
+        core = substring(L, a, b)
         d1, d2 = shoulder + 0.3, shoulder + 8.3
         outer = core.buffer(side * d2, single_sided=True)
         inner = core.buffer(side * d1, single_sided=True)
@@ -633,58 +647,76 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
     d = grid.dense(cfg.min_visits)
     seen = d["seen"] > 0
     paint = seen & (d["paint"] >= int(round(255 * cfg.paint_ratio)))
-    stats: dict = {"paint_m2": round(float(paint.sum()) * res * res, 1)}
+    # path cells (for the road surface)
+    P = poses[np.all(np.isfinite(poses), axis=1)]
+    path = resample_polyline(P[:, :2], 0.5) if len(P) >= 2 else P[:, :2]
+    path_cells = _cells(g, path)
+    r0, rinfo = road_like(d, paint, path_cells, cfg)
+    stats: dict = {"paint_m2": round(float(paint.sum()) * res * res, 1), **rinfo}
     lab, pieces = paint_pieces(paint, g, max(2, int(round(cfg.min_piece_length * 0.1 / (res * res)))))
     pieces = [p for p in pieces if p["length"] >= cfg.min_piece_length]
     stats["pieces"] = len(pieces)
     crossings, used = find_crossings(pieces, cfg)
     line_pieces = [p for i, p in enumerate(pieces) if i not in used]
-    # path cells (for the road surface)
-    P = poses[np.all(np.isfinite(poses), axis=1)]
-    path = resample_polyline(P[:, :2], 0.5) if len(P) >= 2 else P[:, :2]
-    path_cells = _cells(g, path)
 
     # ------------------------------------------------------------ dividers
-    lines = [p["line"] for p in line_pieces]
-    chains = link_pieces(lines, cfg, [c.buffer(0.5) for c in crossings])
+    # long pieces (reliable directions) are linked; short ones join the chain they lie on
+    long_idx = [i for i, p in enumerate(line_pieces) if p["length"] >= cfg.link_min_piece]
+    short_idx = [i for i, p in enumerate(line_pieces) if p["length"] < cfg.link_min_piece]
+    lines = [line_pieces[i]["line"] for i in long_idx]
+    chains = [[(long_idx[p], rev) for p, rev in ch] for ch in link_pieces(lines, cfg, [c.buffer(0.5) for c in crossings])]
+    all_lines = [p["line"] for p in line_pieces]
+    chain_lines = [_chain_polyline(ch, all_lines)[0] for ch in chains]
+    extra: dict[int, list[int]] = {}
+    if short_idx and chain_lines:
+        import shapely
+
+        tree = shapely.STRtree([LineString(l) for l in chain_lines])
+        for i in short_idx:
+            a, b = line_pieces[i]["line"][0], line_pieces[i]["line"][-1]
+            mid = shapely.points((a + b) / 2.0)
+            k = tree.query_nearest(mid, max_distance=0.3)
+            if len(k):
+                extra.setdefault(int(k[0]), []).append(i)
     yellow_map = d["yellow"].astype(np.float32) / 255.0
     items = []
-    for ch in chains:
-        line, painted = _chain_polyline(ch, lines)
+    for k, ch in enumerate(chains):
+        line, painted = _chain_polyline(ch, all_lines)
         L = float(_arclen(line)[-1])
         if L <= 0:
             continue
-        rows = np.concatenate([line_pieces[p]["rows"] for p, _ in ch])
-        cols = np.concatenate([line_pieces[p]["cols"] for p, _ in ch])
-        width = float(np.sum([line_pieces[p]["area"] for p, _ in ch]) / max(painted, res))
+        members = [p for p, _ in ch] + extra.get(k, [])
+        painted += sum(line_pieces[i]["length"] for i in extra.get(k, []))
+        painted = min(painted, L)
+        rows = np.concatenate([line_pieces[p]["rows"] for p in members])
+        cols = np.concatenate([line_pieces[p]["cols"] for p in members])
+        width = float(np.sum([line_pieces[p]["area"] for p in members]) / max(painted, res))
         items.append({
             "line": line, "length": L, "painted": painted, "width": width,
             "support": float(d["paint"][rows, cols].mean() / 255.0),
             "yellow_votes": float(yellow_map[rows, cols].sum()), "paint_votes": float(len(rows)),
-            "double": False, "pieces": len(ch),
+            "double": False, "pieces": len(members),
         })
-    items = _merge_doubles(items, cfg)
-    r0, rinfo = road_like(d, paint, path_cells, cfg)
-    stats.update(rinfo)
     solid_lines = [it["line"] for it in items
                    if it["painted"] >= 5.0 and it["painted"] / it["length"] >= cfg.solid_coverage]
-    bands, binfo = edge_bands(r0 | paint, g, solid_lines, cfg)
+    bands, binfo = edge_bands(r0 | paint, g, solid_lines, cfg, crossings)
     stats["edge_lines"] = binfo
     road = road_mask(r0, _fill_polys(r0.shape, g, bands), path_cells, cfg, res)
     stats["road_m2"] = round(float(road.sum()) * res * res, 1)
-    road_core = cv2.erode(road, _disk(0.2 / res))
-    gray = d["gray"].astype(np.float32)
     elements: list[tuple[str, object, dict, float]] = []
     n_off_road = 0
+    # lane lines lie inside the road; a bright curb beside a bright sidewalk passes the
+    # paint test too, but it lies on the road's outline
+    road_core = cv2.erode(road, _disk(0.15 / res))
+    kept = []
     for it in items:
-        if it["length"] < cfg.min_divider_length:
-            continue
-        if _inside_fraction(road_core, g, it["line"]) < 0.6:
+        if it["length"] >= cfg.min_divider_length and _inside_fraction(road_core, g, it["line"]) >= 0.6:
+            kept.append(it)
+        elif it["length"] >= cfg.min_divider_length:
             n_off_road += 1
-            import os
-            if os.environ.get("BDDMAP_DEBUG_OFFROAD"):
-                print("off-road", round(it["length"], 1), np.round(it["line"][[0, -1]], 1).tolist(), round(_inside_fraction(road_core, g, it["line"]), 2))
-            continue
+    items = _merge_doubles(kept, cfg)
+    gray = d["gray"].astype(np.float32)
+    for it in items:
         cov = it["painted"] / it["length"]
         line = smooth_polyline(it["line"], cfg.smooth_sigma, cfg.vertex_spacing)
         dip = None

@@ -44,6 +44,7 @@ class PixelmapConfig:
     tile: int = 512  # tile size in map pixels
     hood_rows: int | None = None  # rows of ego hood at the bottom; None = detect per clip
     frame_step: int = 1  # use every n-th frame
+    refine: bool = False  # refine the poses by registering frames against each other (bddmap/refine.py)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -351,6 +352,12 @@ def run_stage(clip, config: PixelmapConfig = PixelmapConfig(), force: bool = Fal
     n = int(manifest["frame_count"])
     hood = config.hood_rows if config.hood_rows is not None else hood_rows_for_clip(video, cal, n, traj.moving)
     poses = traj.poses
+    refined = None
+    if config.refine:  # bddmap/refine.py; trajectory.json is left as it is
+        from .refine import refine_clip_poses
+
+        refined = refine_clip_poses(video, n, poses, cal.K, cal.camera_from_ego, hood)
+        poses = refined.poses
     # frames the car stood still at add nothing but overwrite with the same view: keep them
     # (the newest frame wins, as the paper does) but never beyond the trajectory.
     bar = progress(total=(n + config.frame_step - 1) // config.frame_step, desc="pixelmap", quiet=quiet, unit="frame")
@@ -382,6 +389,8 @@ def run_stage(clip, config: PixelmapConfig = PixelmapConfig(), force: bool = Fal
         "max_range": config.max_range,
         "tiles": {"size": mosaic.tile, "count": len(mosaic.tiles)},
     }
+    if refined is not None:
+        meta["refined_poses"] = refined.to_json()
     record = clip.make_record(STAGE, stage_cfg, inputs)
     record["outputs"] = {k: file_fingerprint(clip.path(k)) for k in ("pixelmap", "pixelmap_source")}
     validate("pixelmap", {**meta, "produced_by": record}, clip.path("pixelmap_meta"))

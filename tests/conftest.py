@@ -274,3 +274,61 @@ def copy_clip_dir(src, dst):
         m[key] = str((src / m[key]).resolve())
     (dst / "clip.json").write_text(json.dumps(m, indent=1))
     return dst
+
+
+# ------------------------------------------------------------------ NeMO training data (dataset folders)
+#: The two synthetic clips of the NeMO training tests: 5 s at 320x180, no vehicles.
+NEMO_SYNTH = ({"seed": 21, "scenario": "straight", "duration": 5.0, "vehicles": 0},
+              {"seed": 22, "scenario": "intersection", "duration": 5.0, "vehicles": 0})
+
+
+def make_truth_dataset(root, synths, val: int = 1):
+    """A dataset folder (``bddmap build-dataset`` layout) of clip folders built from the synthetic
+    truth (``truth_clip_dir``), each with ``annotation.json`` = the truth map, and a minimal
+    ``index.json`` / ``splits.json`` (``scene_split`` with ``val`` scenes in val,
+    ``training_clips`` of the train scenes: T = D = 4 at 2.5 Hz).  Returns the folder."""
+    import json
+    import shutil
+
+    from bddmap.dataset import scene_split, training_clips
+
+    root = Path(root)
+    ids, counts, fps = [], {}, {}
+    for s in synths:
+        clip = truth_clip_dir(s, root / "clips" / s.clip_id, elements=False)
+        shutil.copy(s.map, clip / "annotation.json")
+        m = json.loads((clip / "clip.json").read_text())
+        ids.append(s.clip_id)
+        counts[s.clip_id], fps[s.clip_id] = int(m["frame_count"]), float(m["fps"])
+    split = scene_split(ids, val_fraction=val / max(1, len(ids)))
+    (root / "index.json").write_text(json.dumps({"format": "bddmap.dataset_index", "version": 1, "clips": [
+        {"clip_id": c, "status": "accepted", "reason": None} for c in sorted(ids)]}))
+    (root / "splits.json").write_text(json.dumps({
+        "format": "bddmap.splits", "version": 1, "val_fraction": val / max(1, len(ids)),
+        "train": split["train"], "val": split["val"],
+        "training_clips": {"T": 4, "D": 4, "sample_hz": 2.5,
+                           "clips": training_clips({c: counts[c] for c in split["train"]}, fps, 4, 4, 2.5)}}))
+    return root
+
+
+@pytest.fixture(scope="session")
+def nemo_dataset(tmp_path_factory):
+    """A 2-scene dataset folder (1 train, 1 val) from ``NEMO_SYNTH``; shared by the session
+    (the caches under ``cache/`` are shared too): copy it (``copy_dataset``) before changing it."""
+    synths = [make_synth_clip(tmp_path_factory, **c) for c in NEMO_SYNTH]
+    return make_truth_dataset(tmp_path_factory.mktemp("nemo_ds"), synths)
+
+
+def copy_dataset(src, dst):
+    """Copy a dataset folder; every clip's ``clip.json`` video/info paths are made absolute."""
+    import json
+    import shutil
+
+    src, dst = Path(src), Path(dst)
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("cache"))
+    for cj in sorted((dst / "clips").glob("*/clip.json")):
+        m = json.loads(cj.read_text())
+        for key in ("video", "info"):
+            m[key] = str((src / "clips" / cj.parent.name / m[key]).resolve())
+        cj.write_text(json.dumps(m, indent=1))
+    return dst

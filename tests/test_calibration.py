@@ -3,6 +3,7 @@ lanes files, rejections."""
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -246,3 +247,51 @@ def test_the_cars_heading_in_its_lane_is_taken_out_of_the_yaw():
     assert cal.yaw_deg == pytest.approx(1.0, abs=0.03)
     assert cal.pitch_deg == pytest.approx(2.0, abs=0.01)
     assert all(k.heading == pytest.approx(heading, abs=0.002) for k in cal.key_frames)
+
+
+# ------------------------------------------------------------------ synthetic clips (bddmap.synth)
+@pytest.mark.parametrize("seed", [1, 3])
+def test_cli_calibrates_synthetic_clips_within_the_targets(synth_clip, tmp_path, seed, capsys):
+    """Small BDD-like clips (12 s, 320x180, straight road, default noise, GPS 1 Hz): the
+    whole command (ingest, trajectory, calibration) against the true camera.  The true
+    lane width is passed, so the height error is the method's, not the prior's."""
+    clip = synth_clip(seed=seed, duration=12.0, width=320, height=180, scenario="straight")
+    cam = json.loads(Path(clip.camera).read_text())
+    synth = json.loads(Path(clip.synth).read_text())
+    lane_width = next(r["lane_width"] for r in synth["world"]["roads"] if r["name"] == "spine")
+    out = tmp_path / "clip"
+    rc = main(["calibrate", str(clip.video), "--info", str(clip.info), "--out", str(out), "--quiet", "--lane-width", str(lane_width)])
+    assert rc == 0, capsys.readouterr().err
+    doc = json.loads((out / "calibration.json").read_text())
+    validate("calibration", doc)
+    assert abs(doc["yaw_deg"] - cam["yaw_deg"]) <= 0.3
+    assert abs(doc["pitch_deg"] - cam["pitch_deg"]) <= 0.3
+    assert abs(doc["camera_height"] / cam["camera_height"] - 1.0) <= 0.05
+    assert doc["spread"]["n_inliers"] >= 5
+    assert doc["method"]["frames_decoded"] <= 0.1 * clip.n_frames
+    if doc["hood_v"] is not None:  # never inside the hood
+        assert doc["hood_v"] <= cam["height"] - cam["hood_rows"] + 1
+
+
+def test_key_frame_reader_counts_frames_like_the_video_reader(synth_clip):
+    """The calibration's cheap reader (seek to I-frames, B-frames skipped, Y plane) gives
+    frame i as VideoReader does (x264 with B-frames, as synth writes)."""
+    import cv2
+
+    from bddmap.calibration import _FrameSampler
+    from bddmap.video import VideoReader
+
+    clip = synth_clip(seed=1, duration=12.0, width=320, height=180, scenario="straight")
+    s = _FrameSampler(clip.video)
+    good = np.ones(len(s), bool)
+    got = {i: img.astype(float) for a, b in s.chunk_starts(good) for i, img in s.read_chunk(a, b, good, 4, 3, 12)}
+    s.close()
+    assert len(got) >= 4 and s.decoded <= 3 * 12
+    with VideoReader(clip.video) as r:
+        assert len(s) == r.frame_count
+        for i, y in got.items():
+            def dist(j):
+                ref = cv2.cvtColor(r.read(j), cv2.COLOR_BGR2GRAY).astype(float)
+                return 1.0 - np.corrcoef(y.ravel(), ref.ravel())[0, 1]
+            near = [j for j in (i - 1, i + 1) if 0 <= j < r.frame_count]
+            assert dist(i) < min(dist(j) for j in near)

@@ -1,7 +1,6 @@
 """bddmap.lanes: the classical detector on rendered frames, and the lanes JSON format."""
 
 import json
-import math
 import time
 
 import numpy as np

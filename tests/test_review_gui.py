@@ -66,6 +66,12 @@ def _open(qtbot, clip, **limits) -> ReviewWindow:
     return win
 
 
+def _activate(qtbot, w):
+    """Shortcuts reach the active window only."""
+    w.activateWindow()
+    qtbot.waitUntil(w.isActiveWindow, timeout=3000)
+
+
 def _canvas(win):
     return win._canvas_widgets.canvas
 
@@ -247,18 +253,24 @@ def test_previous_next_step_through_the_frames_that_saw_the_point(qtbot, clip, r
     assert all(f in hit.frames for f in seen)
     f = viewer.frame_index
     assert np.hypot(*(np.asarray(viewer.marker_uv) - _true_projection(synth, f, hit.world))) < 2.0
+    assert np.hypot(*(_marker_centre(viewer.rendered) - _true_projection(synth, f, hit.world))) < 2.0
     assert viewer.locator.frame_time(seen[0]) > viewer.locator.frame_time(f)
+    _save_screens(win, viewer, artifacts, "previous_x3")
     qtbot.mouseClick(viewer.next_button, Qt.LeftButton)
     assert viewer.frame_index == seen[2]
+    _activate(qtbot, viewer)
+    qtbot.keyClick(viewer, Qt.Key_Left)
+    assert viewer.frame_index == seen[3]
     qtbot.mouseClick(viewer.source_button, Qt.LeftButton)
     assert viewer.frame_index == start
-    # the keyboard: F at the mouse pointer
-    win.activateWindow()
+    viewer.step(-1)
+    # the keyboard: F at the mouse pointer (the viewer follows)
+    _activate(qtbot, win)
     x, y = L.view_point_from_world(win.session.view, p)
-    _move(_canvas(win), _widget_pos(win, x, y))
-    win.show_frame_action.trigger()
-    assert viewer.frame_index == start
-    _save_screens(win, viewer, artifacts, "previous_next")
+    c = _canvas(win)
+    _move(c, _widget_pos(win, x, y))
+    qtbot.keyClick(c, Qt.Key_F)
+    assert win.viewer is viewer and viewer.frame_index == start
 
 
 def test_draw_a_crossing_autosaves_and_save_writes_annotation(qtbot, clip, reviewed_clip_dir):
@@ -280,8 +292,9 @@ def test_draw_a_crossing_autosaves_and_save_writes_annotation(qtbot, clip, revie
     assert [s["shape_type"] for s in draft["shapes"] if s["label"] == "ped_crossing"] == ["polygon"]
     assert (clip / "pixelmap.json").read_bytes() == georef
     assert win.pending and not (clip / "annotation.json").exists()
-    res = win.save_annotation()
-    assert res.ok and res.changed and not win.pending
+    _activate(qtbot, win)
+    qtbot.keyClick(c, Qt.Key_S, Qt.ControlModifier)  # Save annotation.json
+    assert (clip / "annotation.json").is_file() and not win.pending
     ann = load_annotation(clip / "annotation.json")
     assert ann.source == "review" and len(ann.elements) == len(draft["shapes"])
     xing = ann.of_class("ped_crossing")
@@ -327,7 +340,7 @@ def test_killed_session_is_recovered(qtbot, clip):
     assert again.opened_from == "review/labelme.json" and any("recovered" in x for x in again.notes)
     win2 = ReviewWindow(again)
     qtbot.addWidget(win2)
-    assert len(win2._docks.label_list) == n
+    assert len(win2._docks.label_list) == n and win2.pending  # closing it would save the recovered edits
     assert win2.save_annotation().ok
     assert len(load_annotation(clip / "annotation.json").elements) == n
 
@@ -373,15 +386,16 @@ def test_downscaled_map_keeps_the_georeference(qtbot, clip, reviewed_clip_dir, a
     _save_screens(win, viewer, artifacts, "downscaled")
 
 
+@pytest.mark.slow
 def test_large_map_opens_quickly(qtbot, tmp_path):
-    """A 6000 x 8000 pixel map (the size of a long clip's) opens in well under 5 s."""
+    """A 6000 x 8000 pixel map (larger than a 40 s clip's) opens in well under 5 s."""
     W, H = 6000, 8000
     root = tmp_path / "big"
     root.mkdir()
-    yy, xx = np.mgrid[0:H, 0:W].astype(np.uint16)
-    img = np.stack([(xx // 7) % 256, (yy // 5) % 256, ((xx + yy) // 11) % 256], axis=-1).astype(np.uint8)
+    tile = np.random.default_rng(0).integers(0, 255, (400, 600, 3), dtype=np.uint8)
+    img = np.tile(tile, (H // 400, W // 600, 1))
     cv2.imwrite(str(root / "pixelmap.png"), img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    del img, xx, yy
+    del img
     r = 0.05
     (root / "pixelmap.json").write_text(json.dumps({
         "format": "bddmap.pixelmap", "version": 1, "clip_id": "big", "image": "pixelmap.png",

@@ -293,6 +293,7 @@ def test_unsaved_draft_is_recovered_and_a_stale_one_set_aside(clip):
     assert L.pending_changes(s)
     again = L.open_review(clip)
     assert again.opened_from == "review/labelme.json" and any("recovered" in n for n in again.notes)
+    assert again.recovered
     assert len(json.loads(again.labelme_path.read_text())["shapes"]) == len(doc["shapes"])
     # annotation.json changed after the draft (someone else's import): the draft is set aside, not lost
     ann = load_annotation(clip / "annotation.json")
@@ -300,7 +301,7 @@ def test_unsaved_draft_is_recovered_and_a_stale_one_set_aside(clip):
     save_annotation(clip / "annotation.json", Annotation(ann.clip_id, ann.geo_origin, ann.elements[:2], "review"))
     os.utime(clip / "annotation.json", (later, later))
     third = L.open_review(clip)
-    assert third.opened_from == "annotation.json"
+    assert third.opened_from == "annotation.json" and not third.recovered
     kept = list((clip / "review" / "history").glob("labelme-*.json"))
     assert len(kept) == 1 and len(json.loads(kept[0].read_text())["shapes"]) == len(doc["shapes"])
     assert len(json.loads(third.labelme_path.read_text())["shapes"]) == 2

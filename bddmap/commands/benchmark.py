@@ -1,0 +1,96 @@
+"""``bddmap benchmark DATASET``: the paper's tables 1-4 (mIoU of fused BEV maps), with figures."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from ..benchmark import ABLATION_NAMES, METHODS, BenchmarkConfig, run_benchmark
+from .common import add_quiet, positive_int
+
+HELP = "score Overwrite, Maxpool and NeMO (tables 1-4: ego BEV, scene maps, ablations, pose noise) on a split"
+
+
+def _methods(text: str) -> tuple[str, ...]:
+    items = [t.strip().lower() for t in text.split(",") if t.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError("give at least one method, for example overwrite,maxpool,nemo")
+    bad = [t for t in items if t not in METHODS]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown method {bad[0]!r} (choose from {', '.join(METHODS)})")
+    if len(set(items)) != len(items):
+        raise argparse.ArgumentTypeError(f"a method is listed twice in {text!r}")
+    return tuple(items)
+
+
+def _noise(text: str) -> tuple[float, ...]:
+    try:
+        vals = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"noise levels must be numbers separated by commas, got {text!r}") from None
+    if not vals or any(not (v >= 0 and math.isfinite(v)) for v in vals):
+        raise argparse.ArgumentTypeError(f"noise levels must be non-negative numbers, got {text!r}")
+    if len(set(vals)) != len(vals):
+        raise argparse.ArgumentTypeError(f"a noise level is listed twice in {text!r}")
+    return tuple(vals)
+
+
+def _ablation(text: str) -> tuple[str, Path]:
+    name, sep, path = text.partition("=")
+    if not sep or not path:
+        raise argparse.ArgumentTypeError(f"ablations are NAME=CHECKPOINT, got {text!r}")
+    if name not in ABLATION_NAMES:
+        raise argparse.ArgumentTypeError(f"unknown ablation {name!r} (choose from {', '.join(ABLATION_NAMES)})")
+    return name, Path(path)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dataset", type=Path, metavar="DATASET", help="dataset folder (splits.json, clips/<id>/annotation.json)")
+    p.add_argument("--split", choices=("val", "train"), default="val", help="which split to score (default val)")
+    p.add_argument("--methods", type=_methods, default=None, metavar="LIST",
+                   help="comma-separated fusers among overwrite,maxpool,nemo (default: all three; "
+                        "overwrite,maxpool without --checkpoint)")
+    p.add_argument("--noise", type=_noise, default=(0.0, 0.1, 0.5), metavar="LEVELS",
+                   help="pose-noise sigmas (degrees on yaw, metres on x, y), comma-separated (default 0,0.1,0.5)")
+    p.add_argument("--checkpoint", type=Path, metavar="CKPT", help="NeMO checkpoint (method nemo)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--frontend", type=Path, metavar="CKPT",
+                     help="frontend checkpoint: predict every scene's frames (cached in OUT/predictions/)")
+    src.add_argument("--predictions", type=Path, metavar="DIR",
+                     help="per-frame BEV predictions DIR/<clip_id>.npz (data_spec/benchmark.md), any frontend")
+    p.add_argument("--ablation", type=_ablation, action="extend", nargs="+", default=[], metavar="NAME=CKPT",
+                   help=f"NeMO ablation checkpoints for table 3 ({', '.join(ABLATION_NAMES)})")
+    p.add_argument("--out", type=Path, metavar="DIR", help="output folder (default DATASET/benchmark/)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the pose noise (default 0)")
+    p.add_argument("--figures", type=int, default=3, metavar="K", help="scenes drawn as map figures (default 3)")
+    p.add_argument("--limit", type=positive_int, metavar="K", help="only the first K scenes of the split")
+    add_quiet(p)
+
+
+def _usage_error(msg: str) -> int:
+    print(f"usage: bddmap benchmark DATASET [options]\nbddmap benchmark: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def run(args) -> int:
+    methods = args.methods
+    if methods is None:
+        methods = METHODS if args.checkpoint is not None else ("overwrite", "maxpool")
+    abl = {}
+    for name, path in args.ablation:
+        if name in abl:
+            return _usage_error(f"ablation {name} given twice")
+        abl[name] = path
+    cfg = BenchmarkConfig(dataset=args.dataset, split=args.split, methods=tuple(methods), noise=tuple(args.noise),
+                          checkpoint=args.checkpoint, frontend=args.frontend, predictions=args.predictions,
+                          ablations=abl, out=args.out, seed=args.seed, quiet=args.quiet,
+                          figures=max(0, args.figures), limit=args.limit)
+    try:
+        cfg.check()
+    except ValueError as e:
+        return _usage_error(str(e))
+    res = run_benchmark(cfg)
+    print(res["summary"])
+    return 0

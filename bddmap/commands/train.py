@@ -1,0 +1,51 @@
+"""``bddmap train DATASET --stage frontend|fusion``: the PV-to-BEV frontend, then NeMO's fusion."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..nemo.config import ABLATIONS
+from .common import add_quiet, positive_float, positive_int
+
+HELP = "train the PV-to-BEV frontend (single frames) or NeMO's fusion (T-frame clips) on a dataset folder"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("dataset", type=Path, metavar="DATASET", help="dataset folder (bddmap build-dataset) with splits.json")
+    p.add_argument("--stage", choices=("frontend", "fusion"), required=True,
+                   help="frontend: the IPM + CNN frontend on single frames; fusion: NeMO on T-frame clips, frontend frozen")
+    p.add_argument("--preset", choices=("cpu", "paper"), default="cpu",
+                   help="cpu (default): bev 100x100 @ 0.3 m, small NeMO; paper: bev 200x200 @ 0.15 m, paper sizes")
+    p.add_argument("--ablation", choices=[a for a in ABLATIONS if a != "full"],
+                   help="fusion: one ablation of the paper's table 3")
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument("--epochs", type=positive_int, metavar="N", help="epochs (default: frontend 10, fusion 2)")
+    budget.add_argument("--minutes", type=positive_float, metavar="M", help="train for about M minutes instead")
+    p.add_argument("--out", type=Path, metavar="CKPT",
+                   help="checkpoint to write (default DATASET/checkpoints/frontend.pt, fusion[_ABLATION].pt)")
+    p.add_argument("--frontend", type=Path, metavar="CKPT",
+                   help="fusion: the frontend checkpoint, or a folder of BEV prediction files (external frontend); "
+                        "default DATASET/checkpoints/frontend.pt")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0): same seed, same run")
+    p.add_argument("--batch-size", type=positive_int, metavar="B", help="frames (frontend, default 8) or clips (fusion, default 1)")
+    p.add_argument("--threads", type=positive_int, metavar="N", help="torch CPU threads (default: torch's choice)")
+    add_quiet(p)
+
+
+def run(args) -> int:
+    from ..errors import InputError
+    from ..nemo import train as T
+
+    T.threads(args.threads)
+    if args.stage == "frontend":
+        if args.ablation or args.frontend:
+            raise InputError("--ablation and --frontend belong to --stage fusion", args.dataset)
+        res = T.train_frontend(args.dataset, args.out, preset=args.preset, epochs=args.epochs, minutes=args.minutes,
+                               seed=args.seed, batch_size=args.batch_size or 8, quiet=args.quiet)
+    else:
+        frontend = args.frontend or args.dataset / "checkpoints" / "frontend.pt"
+        res = T.train_fusion(args.dataset, frontend, args.out, preset=args.preset, ablation=args.ablation,
+                             epochs=args.epochs, minutes=args.minutes, seed=args.seed, batch_size=args.batch_size or 1,
+                             quiet=args.quiet)
+    print(res.summary())
+    return 0

@@ -1,0 +1,421 @@
+"""Training loops of ``bddmap train``: the frontend on single frames, NeMO on T-frame clips.
+
+Paper appendix A.1 ("training phase"), the PV-to-BEV model and the fusion are
+trained separately:
+
+* :func:`train_frontend` - the default frontend (``bddmap.nemo.frontend``) on
+  the single frames of the train scenes (samples at 2.5 Hz): weighted
+  cross-entropy on the visible cells, Adam lr 1e-3, weight decay 1e-7.
+* :func:`train_fusion` - NeMO (LSA + HomoGridFusion) on the T = 4 / D = 4
+  training clips.  The frontend is frozen (eval mode); its per-frame bev
+  probabilities are computed once per scene and cached on disk
+  (``DATASET/cache/<clip>/bev_<frontend digest>.npy``, float16), so epochs never
+  rerun it.  An external frontend is a folder of BEV prediction files
+  (``data_spec/bev_predictions.md``) given instead of a checkpoint.  Each clip
+  is fused on a fixed plane of ``plane_cells(grid)`` cells (256 x 256 at
+  0.15 m, 128 x 128 at 0.3 m: 38.4 m), centred on the clip
+  (``PlaneSpec.around``, as ``NeMO.plane_for``); the scene ground truth is
+  rasterized on that plane; cross-entropy many-to-one (or the ablation's
+  supervision) on the cells the visibility masks observed; Adam lr 1e-3,
+  weight decay 1e-7.
+
+Both validate on the val split every epoch (loss and mIoU: HDMapNet's IoU per
+class with intersection and union summed over the split; the frontend on the
+visible bev cells, the fusion on the observed plane cells) and keep the best
+checkpoint (lowest val loss; train loss without val scenes).  ``seed`` makes a
+run repeatable (weights init, shuffling; ``minutes`` budgets are not, as they
+depend on the machine's speed).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..progress import progress
+from .checkpoint import load_checkpoint, save_checkpoint
+from .config import ABLATIONS, NemoConfig, ablation as apply_ablation, preset as nemo_preset
+from .data import ClipDataset, FrameDataset, IpmSpec, NemoData, _cached_npy, _key, collate_clips, plane_cells
+from .frontend import FrontendConfig, IpmFrontend, frontend_digest, frontend_preset, load_frontend, n_parameters, save_frontend
+from .model import NeMO
+
+__all__ = ["STAGES", "TrainResult", "load_fusion", "miou", "train_frontend", "train_fusion"]
+
+STAGES = ("frontend", "fusion")
+CLASS_NAMES = ("divider", "ped_crossing", "boundary")
+DEFAULT_EPOCHS = {"frontend": 10, "fusion": 2}
+
+
+@dataclass
+class TrainResult:
+    stage: str
+    checkpoint: Path
+    epochs: int  # epochs run (a partial last epoch under a time budget counts)
+    steps: int
+    train_loss: float
+    val_loss: float | None
+    val_miou: dict | None  # {"divider", "ped_crossing", "boundary", "all"} in [0, 1]
+    best_epoch: int
+    seconds: float
+    history: list = field(default_factory=list)
+    info: dict = field(default_factory=dict)
+
+    def summary(self) -> str:
+        """One line: what was trained, final losses, the kept (best) epoch's val mIoU, time, checkpoint."""
+        last = self.history[-1] if self.history else {}
+        lv = last.get("val_loss")
+        final = f"final train loss {self.train_loss:.4f}" + ("" if lv is None else f" / val loss {lv:.4f}")
+        if self.val_loss is None:
+            best = f"best epoch {self.best_epoch} by train loss (no val scenes)"
+        else:
+            best = f"best epoch {self.best_epoch}: val loss {self.val_loss:.4f}"
+            if self.val_miou:
+                per = ", ".join(f"{k} {100 * self.val_miou[k]:.1f}" for k in CLASS_NAMES)
+                best += f", val mIoU {100 * self.val_miou['all']:.1f} % ({per})"
+        what = self.info.get("what", self.stage)
+        return (f"{what}: {self.epochs} epoch(s), {self.steps} steps, {self.seconds:.0f} s; {final}; {best} "
+                f"-> {self.checkpoint}")
+
+
+# --------------------------------------------------------------------------- helpers
+def _seed(seed: int) -> torch.Generator:
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+    return torch.Generator().manual_seed(seed)
+
+
+def miou_counts(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """Intersection and union (3,) per class (divider, ped_crossing, boundary) of label maps on ``valid`` cells."""
+    inter, union = np.zeros(3), np.zeros(3)
+    for c in range(1, 4):
+        p, t = (pred == c) & valid, (target == c) & valid
+        inter[c - 1] = float((p & t).sum())
+        union[c - 1] = float((p | t).sum())
+    return inter, union
+
+
+def miou(inter: np.ndarray, union: np.ndarray) -> dict:
+    """IoU per class (0 where the union is empty) and their mean ``"all"``, in [0, 1]."""
+    iou = np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+    d = {k: float(v) for k, v in zip(CLASS_NAMES, iou)}
+    d["all"] = float(iou.mean())
+    return d
+
+
+class _Budget:
+    def __init__(self, epochs: int | None, minutes: float | None, stage: str, max_steps: int | None):
+        if epochs is None and minutes is None:
+            epochs = DEFAULT_EPOCHS[stage]
+        self.epochs = math.inf if epochs is None else int(epochs)
+        self.deadline = math.inf if minutes is None else time.monotonic() + 60.0 * float(minutes)
+        self.max_steps = math.inf if max_steps is None else int(max_steps)
+        self.steps = 0
+
+    def out_of_time(self) -> bool:
+        return time.monotonic() >= self.deadline or self.steps >= self.max_steps
+
+
+def _adam(model: torch.nn.Module, lr: float, weight_decay: float) -> torch.optim.Optimizer:
+    return torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
+
+
+def _default_out(data: NemoData, name: str) -> Path:
+    return data.root / "checkpoints" / f"{name}.pt"
+
+
+# --------------------------------------------------------------------------- frontend
+def _frontend_eval(net: IpmFrontend, loader) -> tuple[float, dict]:
+    net.eval()
+    tot, n = 0.0, 0
+    inter, union = np.zeros(3), np.zeros(3)
+    with torch.no_grad():
+        for b in loader:
+            logits = net(b["image"], b["mask"])
+            tot += float(net.loss(logits, b["target"], b["mask"])) * len(b["image"])
+            n += len(b["image"])
+            i, u = miou_counts(logits.argmax(1), b["target"], b["mask"])
+            inter += i
+            union += u
+    net.train()
+    return tot / max(n, 1), miou(inter, union)
+
+
+def train_frontend(dataset, out=None, preset: str = "cpu", cfg: FrontendConfig | None = None, epochs: int | None = None,
+                   minutes: float | None = None, seed: int = 0, batch_size: int = 8, lr: float = 1e-3,
+                   weight_decay: float = 1e-7, quiet: bool = False, max_steps: int | None = None) -> TrainResult:
+    """Train the default frontend on the train scenes' frames; returns a :class:`TrainResult`.
+
+    ``cfg`` overrides the ``preset`` (``cpu``: 100 x 100 at 0.3 m; ``paper``: 200 x 200 at 0.15 m).
+    """
+    t0 = time.perf_counter()
+    data = dataset if isinstance(dataset, NemoData) else NemoData(dataset)
+    cfg = cfg or frontend_preset(preset)
+    out = Path(out) if out is not None else _default_out(data, "frontend")
+    train_ids, val_ids = data.scene_ids("train"), data.scene_ids("val")
+    if not train_ids:
+        raise InputError("no train scene has a reviewed annotation.json (the ground truth for training)", data.root)
+    train_ds = FrameDataset(data, "train", cfg.ipm, quiet)
+    val_ds = FrameDataset(data, "val", cfg.ipm, quiet) if val_ids else None
+    gen = _seed(seed)
+    net = IpmFrontend(cfg)
+    opt = _adam(net, lr, weight_decay)
+    loader = torch.utils.data.DataLoader(train_ds, batch_size=batch_size, shuffle=True, generator=gen, drop_last=False)
+    val_loader = torch.utils.data.DataLoader(val_ds, batch_size=16) if val_ds is not None and len(val_ds) else None
+    budget = _Budget(epochs, minutes, "frontend", max_steps)
+    best, best_epoch, history, train_loss, epoch = math.inf, 0, [], math.nan, 0
+    g = cfg.grid
+    what = f"frontend {cfg.name} ({cfg.preset}, {g.rows}x{g.cols} @ {g.resolution} m, {n_parameters(net) / 1e3:.0f} k params)"
+    meta_base = {"stage": "frontend", "dataset": str(data.root), "seed": seed, "train_scenes": len(train_ids),
+                 "val_scenes": len(val_ids), "train_frames": len(train_ds), "lr": lr, "weight_decay": weight_decay,
+                 "batch_size": batch_size}
+    net.train()
+    while epoch < budget.epochs and not budget.out_of_time():
+        epoch += 1
+        tot, n = 0.0, 0
+        bar = progress(loader, desc=f"frontend epoch {epoch}", quiet=quiet, unit="batch")
+        for b in bar:
+            loss = net.loss(net(b["image"], b["mask"]), b["target"], b["mask"])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            budget.steps += 1
+            tot += float(loss.detach()) * len(b["image"])
+            n += len(b["image"])
+            bar.set_postfix(loss=f"{tot / n:.4f}")
+            if budget.out_of_time():
+                break
+        bar.close()
+        train_loss = tot / max(n, 1)
+        val_loss, val_iou = _frontend_eval(net, val_loader) if val_loader is not None else (None, None)
+        history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "val_miou": val_iou})
+        score = val_loss if val_loss is not None else train_loss
+        if score < best:
+            best, best_epoch = score, epoch
+            save_frontend(out, net, {**meta_base, "epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
+                                     "val_miou": val_iou})
+    if epoch == 0:
+        raise InputError("the time budget ended before the first training step", data.root)
+    data.close()
+    h = history[best_epoch - 1]
+    return TrainResult("frontend", out, epoch, budget.steps, train_loss, h["val_loss"], h["val_miou"], best_epoch,
+                       time.perf_counter() - t0, history, {"what": what, "frames": len(train_ds)})
+
+
+# --------------------------------------------------------------------------- fusion: bev sources
+def frontend_bev_source(data: NemoData, net: IpmFrontend, clip_ids: list[str], quiet: bool = True):
+    """Cache the frozen frontend's probabilities of every sample frame of ``clip_ids`` on disk
+    (``DATASET/cache/<clip>/bev_<digest>.npy`` float16) and return ``(clip_id, frames) ->
+    (probs (T, 4, R, C) float32, mask (T, R, C) bool)``."""
+    spec = net.cfg.ipm
+    digest = frontend_digest(net)
+    arrays = {}
+    net.eval()
+    for cid in clip_ids:
+        ipm, rows = data.ipm(cid, spec, quiet)
+        vis = data.scene(cid).visibility(spec)
+        mask_t = torch.from_numpy(vis)
+        info = {"kind": "bev", "clip_id": cid, "frontend": digest, "ipm": Path(getattr(ipm, "filename", "") or "").name,
+                "frames": sorted(rows)}
+        path = data.cache_dir(cid) / f"bev_{_key(info)}.npy"
+
+        def fill(a, ipm=ipm, mask_t=mask_t, cid=cid):
+            bar = progress(total=len(ipm), desc=f"frontend {cid}", quiet=quiet, unit="frame")
+            for k0 in range(0, len(ipm), 16):
+                img = torch.from_numpy(np.array(ipm[k0 : k0 + 16]))
+                a[k0 : k0 + len(img)] = net.predict(img, mask_t[None].expand(len(img), -1, -1)).numpy().astype(np.float16)
+                bar.update(len(img))
+            bar.close()
+
+        g = spec.grid
+        probs = _cached_npy(path, (len(ipm), 4, g.rows, g.cols), np.float16, fill, info)
+        arrays[cid] = (probs, rows, vis)
+
+    def source(cid, frames):
+        probs, rows, vis = arrays[cid]
+        ks = [rows[f] for f in frames]
+        return np.asarray(probs[ks], dtype=np.float32), np.repeat(vis[None], len(ks), 0)
+
+    return source
+
+
+def predictions_bev_source(data: NemoData, pred_dir: Path, clip_ids: list[str]):
+    """An external frontend's prediction files (``PRED_DIR/<clip_id>.npz``) as a bev source;
+    returns ``(source, grid)``.  Each file is converted once into memory-mapped cache files."""
+    from ..clipdir import file_fingerprint
+    from .predictions import prediction_path, read_predictions
+
+    arrays, grid = {}, None
+    for cid in clip_ids:
+        path = prediction_path(pred_dir, cid)
+        p = read_predictions(path)
+        if grid is None:
+            grid = p.bev_grid
+        elif p.bev_grid != grid:
+            raise InputError(f"bev grid {p.bev_grid} differs from the other scenes' {grid}", path)
+        info = {"kind": "bev_external", "clip_id": cid, "file": file_fingerprint(path)}
+        key = _key(info)
+        d = data.cache_dir(cid)
+        probs = _cached_npy(d / f"bevext_{key}.npy", p.probs.shape, np.float16, lambda a, p=p: a.__setitem__(..., p.probs), info)
+        mask = _cached_npy(d / f"bevext_{key}_mask.npy", p.mask.shape, np.bool_, lambda a, p=p: a.__setitem__(..., p.mask))
+        arrays[cid] = (probs, mask, {int(f): k for k, f in enumerate(p.frame_index)}, p.poses)
+
+    def source(cid, frames):
+        probs, mask, rows, _ = arrays[cid]
+        missing = [f for f in frames if f not in rows]
+        if missing:
+            raise InputError(f"frame {missing[0]} of a training clip is not in the predictions file",
+                             prediction_path(pred_dir, cid))
+        ks = [rows[f] for f in frames]
+        return np.asarray(probs[ks], dtype=np.float32), np.array(mask[ks])
+
+    return source, grid
+
+
+# --------------------------------------------------------------------------- fusion
+def load_fusion(path, expected: NemoConfig | None = None) -> tuple[NeMO, dict]:
+    """A fusion checkpoint of ``bddmap train --stage fusion``: (NeMO in eval mode, meta).
+
+    ``InputError`` for a frontend checkpoint, another config (``expected``) or any damage.
+    """
+    from .frontend import FORMAT as FRONTEND_FORMAT
+
+    path = Path(path)
+    try:
+        model, meta = load_checkpoint(path, expected)
+    except InputError as e:
+        if FRONTEND_FORMAT in str(e):
+            raise InputError("this is a frontend checkpoint (stage frontend), not a NeMO fusion checkpoint", path) from None
+        raise
+    if meta.get("stage", "fusion") != "fusion":
+        raise InputError(f"checkpoint of stage {meta.get('stage')!r}, expected a fusion checkpoint", path)
+    return model, meta
+
+
+def _fusion_eval(model: NeMO, loader, grid, ds: ClipDataset) -> tuple[float, dict]:
+    model.eval()
+    tot, n = 0.0, 0
+    inter, union = np.zeros(3), np.zeros(3)
+    with torch.no_grad():
+        for batch, plane in loader:
+            out = model.forward_clip(batch["bev"], batch["poses"], plane, grid, batch["mask"])
+            B = len(batch["poses"])
+            tot += float(model.loss(out, batch["plane_target"])) * B
+            n += B
+            i, u = miou_counts(out.logits.argmax(1), batch["plane_target"], out.observed)
+            inter += i
+            union += u
+    model.train()
+    return tot / max(n, 1), miou(inter, union)
+
+
+def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str | None = None,
+                 cfg: NemoConfig | None = None, epochs: int | None = None, minutes: float | None = None, seed: int = 0,
+                 batch_size: int = 1, lr: float = 1e-3, weight_decay: float = 1e-7, quiet: bool = False,
+                 max_steps: int | None = None, plane: int | None = None) -> TrainResult:
+    """Train NeMO on the training clips with a frozen frontend; returns a :class:`TrainResult`.
+
+    ``frontend``: a frontend checkpoint (``bddmap train --stage frontend``), an
+    :class:`IpmFrontend`, or a folder of BEV prediction files (an external frontend).
+    ``cfg`` overrides ``preset`` + ``ablation``; ``plane`` the plane side (default :func:`plane_cells`).
+    """
+    t0 = time.perf_counter()
+    data = dataset if isinstance(dataset, NemoData) else NemoData(dataset)
+    if cfg is None:
+        cfg = nemo_preset(preset)
+        if ablation not in (None, "full"):
+            if ablation not in ABLATIONS:
+                raise ValueError(f"unknown ablation {ablation!r} (known: {', '.join(ABLATIONS)})")
+            cfg = apply_ablation(cfg, ablation)
+    name = "fusion" if ablation in (None, "full") else f"fusion_{ablation}"
+    out = Path(out) if out is not None else _default_out(data, name)
+    train_ids, val_ids = data.scene_ids("train"), data.scene_ids("val")
+    if not train_ids:
+        raise InputError("no train scene has a reviewed annotation.json (the ground truth for training)", data.root)
+    # the frozen frontend, its cache, or an external frontend's files
+    if isinstance(frontend, IpmFrontend) or (frontend is not None and Path(frontend).is_file()):
+        net, fmeta = (frontend, {}) if isinstance(frontend, IpmFrontend) else load_frontend(frontend)
+        net.eval()
+        for p in net.parameters():
+            p.requires_grad_(False)
+        grid = net.cfg.grid
+        source = frontend_bev_source(data, net, train_ids + val_ids, quiet)
+        finfo = {"kind": "checkpoint", "name": net.cfg.name, "digest": frontend_digest(net),
+                 "path": None if isinstance(frontend, IpmFrontend) else str(frontend), "config": net.cfg.to_dict()}
+    elif frontend is not None and Path(frontend).is_dir():
+        source, grid = predictions_bev_source(data, Path(frontend), train_ids + val_ids)
+        finfo = {"kind": "predictions", "path": str(frontend)}
+    else:
+        raise InputError("frontend not found: give a frontend checkpoint (bddmap train --stage frontend) or a folder "
+                         "of BEV prediction files", Path(str(frontend)))
+    spec = IpmSpec(grid)
+    P = int(plane or plane_cells(grid))
+    gen = _seed(seed)
+    model = NeMO(cfg)
+    r = float(cfg.map_resolution or grid.resolution)
+    train_ds = ClipDataset(data, "train", spec, P, r, source, quiet)
+    val_ds = ClipDataset(data, "val", spec, P, r, source, quiet) if val_ids else None
+    if not len(train_ds):
+        raise InputError(f"no training clip of T = {data.T} samples in the train scenes", data.root)
+    coll = lambda items: collate_clips(items, P, r)  # noqa: E731
+    loader = torch.utils.data.DataLoader(train_ds, batch_size=batch_size, shuffle=True, generator=gen, collate_fn=coll)
+    val_loader = (torch.utils.data.DataLoader(val_ds, batch_size=batch_size, collate_fn=coll)
+                  if val_ds is not None and len(val_ds) else None)
+    opt = _adam(model, lr, weight_decay)
+    budget = _Budget(epochs, minutes, "fusion", max_steps)
+    what = (f"fusion NeMO ({cfg.preset}{'' if name == 'fusion' else ', ' + ablation}, {n_parameters(model) / 1e3:.0f} k "
+            f"params, bev {grid.rows}x{grid.cols} @ {grid.resolution} m, plane {P}x{P})")
+    meta_base = {"stage": "fusion", "dataset": str(data.root), "seed": seed, "ablation": ablation or "full",
+                 "bev_grid": {"rows": grid.rows, "cols": grid.cols, "resolution": grid.resolution, "x_min": grid.x_min},
+                 "plane": P, "frontend": finfo, "train_scenes": len(train_ids), "val_scenes": len(val_ids),
+                 "train_clips": len(train_ds), "T": data.T, "D": data.D, "lr": lr, "weight_decay": weight_decay,
+                 "batch_size": batch_size}
+    best, best_epoch, history, train_loss, epoch = math.inf, 0, [], math.nan, 0
+    model.train()
+    while epoch < budget.epochs and not budget.out_of_time():
+        epoch += 1
+        tot, n = 0.0, 0
+        bar = progress(loader, desc=f"fusion epoch {epoch}", quiet=quiet, unit="clip" if batch_size == 1 else "batch")
+        for batch, plane_spec in bar:
+            out_c = model.forward_clip(batch["bev"], batch["poses"], plane_spec, grid, batch["mask"])
+            loss = model.loss(out_c, batch["plane_target"])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            budget.steps += 1
+            B = len(batch["poses"])
+            tot += float(loss.detach()) * B
+            n += B
+            bar.set_postfix(loss=f"{tot / n:.4f}")
+            if budget.out_of_time():
+                break
+        bar.close()
+        train_loss = tot / max(n, 1)
+        val_loss, val_iou = _fusion_eval(model, val_loader, grid, val_ds) if val_loader is not None else (None, None)
+        history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "val_miou": val_iou})
+        score = val_loss if val_loss is not None else train_loss
+        if score < best:
+            best, best_epoch = score, epoch
+            save_checkpoint(out, model, {**meta_base, "epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
+                                         "val_miou": val_iou})
+    if epoch == 0:
+        raise InputError("the time budget ended before the first training step", data.root)
+    data.close()
+    h = history[best_epoch - 1]
+    return TrainResult("fusion", out, epoch, budget.steps, train_loss, h["val_loss"], h["val_miou"], best_epoch,
+                       time.perf_counter() - t0, history, {"what": what, "clips": len(train_ds)})
+
+
+def threads(n: int | None) -> None:
+    """Set torch's CPU threads (``None``: leave the default)."""
+    if n:
+        torch.set_num_threads(int(n))
+        os.environ.setdefault("OMP_NUM_THREADS", str(int(n)))

@@ -1,0 +1,291 @@
+"""``bddmap benchmark`` end to end on hand-made scenes: predictions built from the ground truth."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from shapely.geometry import LineString, Polygon
+
+from bddmap.annotation import Annotation, make_elements, save_annotation
+from bddmap.benchmark import (BenchmarkConfig, evaluation_region, pose_noise, raster_style, read_bev_predictions,
+                              run_benchmark, scene_bounds)
+from bddmap.cli import main
+from bddmap.errors import InputError
+from bddmap.geometry import BevGrid, GeoOrigin
+from bddmap.rasterize import bev_masks_batch
+
+torch.set_num_threads(2)
+
+# 10 m x 10 m at 0.25 m; poses on whole cells and lines on cell centres, so that the
+# ego grids and the scene grid share cells (perfect inputs then score exactly 100)
+BEV = BevGrid(rows=40, cols=40, resolution=0.25, x_min=0.0)
+ORIGIN = GeoOrigin(37.0, -122.0)
+FRAMES = 12
+
+
+def _road(axis: str):
+    def P(x, y):
+        return (x, y) if axis == "x" else (-y, x)
+
+    return make_elements([
+        ("divider", LineString([P(-10, 0.125), P(40, 0.125)]), {}),
+        ("boundary", LineString([P(-10, -4.125), P(40, -4.125)]), {}),
+        ("boundary", LineString([P(-10, 4.375), P(40, 4.375)]), {}),
+        ("ped_crossing", Polygon([P(9.125, -4.125), P(11.125, -4.125), P(11.125, 4.375), P(9.125, 4.375)]), {}),
+    ])
+
+
+def _fov(bev: BevGrid) -> np.ndarray:
+    ego = bev.cell_centres_ego()
+    return np.abs(ego[..., 1]) <= 0.8 * ego[..., 0] + 1.0  # a camera cone
+
+
+def _poses(axis: str, n: int) -> np.ndarray:
+    s = np.arange(n) * 1.0  # 1 m per frame, straight
+    if axis == "x":
+        return np.stack([s, np.zeros(n), np.zeros(n)], 1)
+    return np.stack([np.zeros(n), s, np.full(n, np.pi / 2)], 1)
+
+
+def write_predictions(path: Path, clip_id: str, probs, mask, poses, frame_index=None, **meta_over):
+    meta = {"format": "bddmap.bev_predictions", "version": 1, "clip_id": clip_id,
+            "bev_grid": {"rows": BEV.rows, "cols": BEV.cols, "resolution": BEV.resolution, "x_min": BEV.x_min},
+            "geo_origin": ORIGIN.to_json(), "frontend": "gt+noise"}
+    meta.update(meta_over)
+    n = len(poses)
+    fi = np.arange(n, dtype=np.int64) * 12 if frame_index is None else frame_index
+    np.savez_compressed(path, probs=np.asarray(probs, np.float16), mask=mask, poses=np.asarray(poses, np.float64),
+                        frame_index=fi, meta=np.array(json.dumps(meta)))
+
+
+def make_dataset(root: Path, prob_noise: float = 0.0, n_scenes: int = 2, seed: int = 0):
+    """A dataset folder (clips/<id>/annotation.json, splits.json) and GT-based predictions."""
+    rng = np.random.default_rng(seed)
+    ds, pred = root / "ds", root / "preds"
+    pred.mkdir(parents=True, exist_ok=True)
+    ids = [f"scene{k}" for k in range(n_scenes)]
+    style = raster_style(BEV.resolution)
+    for k, cid in enumerate(ids):
+        axis = "x" if k % 2 == 0 else "y"
+        ann = Annotation(cid, ORIGIN, _road(axis), source="review")
+        save_annotation(ds / "clips" / cid / "annotation.json", ann)
+        poses = _poses(axis, FRAMES)
+        gt = bev_masks_batch(ann, poses, BEV, style).astype(np.float32)
+        probs = gt * (1 - prob_noise) + prob_noise * rng.random(gt.shape)
+        probs /= probs.sum(1, keepdims=True)
+        mask = np.broadcast_to(_fov(BEV), (FRAMES, BEV.rows, BEV.cols)).copy()
+        write_predictions(pred / f"{cid}.npz", cid, probs, mask, poses)
+    (ds / "splits.json").write_text(json.dumps({"format": "bddmap.splits", "version": 1, "train": [], "val": ids}))
+    return ds, pred
+
+
+@pytest.fixture(scope="module")
+def noisy_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bench")
+    ds, pred = make_dataset(root, prob_noise=0.3)
+    out = root / "out"
+    rc = main(["benchmark", str(ds), "--predictions", str(pred), "--methods", "overwrite,maxpool",
+               "--noise", "0,0.5,2", "--out", str(out), "--quiet"])
+    assert rc == 0
+    return out, json.loads((out / "results.json").read_text())
+
+
+def test_end_to_end_outputs(noisy_run, capsys):
+    out, res = noisy_run
+    assert (out / "results.md").is_file()
+    for f in ("maps_scene0.png", "maps_scene1.png", "noise.png"):
+        import cv2
+
+        img = cv2.imread(str(out / f))
+        assert img is not None and img.shape[0] > 100 and img.shape[1] > 100, f
+    md = (out / "results.md").read_text()
+    for title in ("Table 1", "Table 2", "Table 4", "Overwrite", "Maxpool", "single frame"):
+        assert title in md
+    assert "Table 3" not in md  # no ablations given
+    cfg = res["config"]
+    assert cfg["scene_ids"] == ["scene0", "scene1"] and cfg["split"] == "val"
+    assert cfg["noise_levels"] == [0.0, 0.5, 2.0] and cfg["seed"] == 0
+    assert cfg["bddmap_version"] and cfg["methods"] == ["overwrite", "maxpool"]
+    r = res["results"]
+    assert set(r["scene"]) == {"0", "0.5", "2"} and set(r["ego"]) == {"0", "0.5", "2"}
+    t = r["scene"]["0"]["overwrite"]
+    assert set(t["classes"]) == {"divider", "ped_crossing", "boundary"}
+    assert t["all"] == pytest.approx(np.mean([c["iou"] for c in t["classes"].values()]))
+    # split sums = the per-scene counts added up
+    inter = sum(np.array(s["scene"]["0"]["overwrite"]["intersection"]) for s in res["per_scene"].values())
+    assert inter.tolist() == [t["classes"][c]["intersection"] for c in ("divider", "ped_crossing", "boundary")]
+    assert r["frontend"]["all"] > 90  # argmax of GT + 30 % uniform noise is still mostly right
+    assert res["timing"]["scoring_s"] < 10
+
+
+def test_pose_noise_lowers_scores(noisy_run):
+    _, res = noisy_run
+    sc = res["results"]["scene"]
+    for m in ("overwrite", "maxpool"):
+        a = [sc[k][m]["all"] for k in ("0", "0.5", "2")]
+        assert a[0] > a[1] > a[2], (m, a)
+    mean = [np.mean([sc[k][m]["all"] for m in ("overwrite", "maxpool")]) for k in ("0", "0.5", "2")]
+    assert mean[0] > mean[1] > mean[2]
+
+
+def test_perfect_predictions_score_100(tmp_path):
+    ds, pred = make_dataset(tmp_path, prob_noise=0.0)
+    res = run_benchmark(BenchmarkConfig(ds, methods=("overwrite", "maxpool"), noise=(0.0,), predictions=pred,
+                                        out=tmp_path / "o", quiet=True, figures=0))
+    r = res["results"]
+    assert r["frontend"]["all"] == pytest.approx(100.0)
+    for m in ("overwrite", "maxpool"):
+        assert r["scene"]["0"][m]["all"] == pytest.approx(100.0, abs=0.05), m
+        assert r["ego"]["0"][m]["all"] == pytest.approx(100.0, abs=0.05), m
+    assert res["summary"].startswith("scene-level All mIoU: Overwrite 100.0, Maxpool 100.0; results in")
+
+
+def test_nemo_and_ablation_plumbing(tmp_path, capsys):
+    from bddmap.nemo import NeMO, ablation, preset, save_checkpoint
+
+    torch.manual_seed(0)
+    ds, pred = make_dataset(tmp_path, prob_noise=0.2, n_scenes=1)
+    ck = save_checkpoint(tmp_path / "nemo.pt", NeMO(preset("cpu")), {"note": "untrained"})
+    ab = save_checkpoint(tmp_path / "nolsa.pt", NeMO(ablation(preset("cpu"), "no_lsa")), {})
+    out = tmp_path / "out"
+    rc = main(["benchmark", str(ds), "--predictions", str(pred), "--checkpoint", str(ck), "--ablation",
+               f"no_lsa={ab}", "--noise", "0", "--out", str(out), "--quiet"])
+    assert rc == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert line.startswith("scene-level All mIoU: Overwrite") and "NeMO" in line and str(out) in line
+    res = json.loads((out / "results.json").read_text())
+    assert list(res["results"]["scene"]["0"]) == ["overwrite", "maxpool", "nemo", "nemo:no_lsa"]
+    cks = res["config"]["checkpoints"]
+    import hashlib
+
+    assert cks["nemo"]["sha256"] == hashlib.sha256(Path(ck).read_bytes()).hexdigest()
+    assert cks["nemo:no_lsa"]["differs_from_expected"] == {}
+    md = (out / "results.md").read_text()
+    assert "Table 3" in md and "w/o LSA" in md
+
+
+def test_bad_predictions_file_is_one_error(tmp_path, capsys):
+    ds, pred = make_dataset(tmp_path, n_scenes=1)
+    good = dict(np.load(pred / "scene0.npz"))
+    np.savez(pred / "scene0.npz", **{k: v for k, v in good.items() if k != "mask"})
+    rc = main(["benchmark", str(ds), "--predictions", str(pred), "--noise", "0", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and len(err) == 1
+    assert "scene0.npz" in err[0] and "missing arrays mask" in err[0]
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda d: d.update(probs=d["probs"][:, :3]), "probs has shape"),
+    (lambda d: d.update(probs=np.full_like(d["probs"], np.nan)), "probabilities"),
+    (lambda d: d.update(probs=d["probs"].astype(np.float32)), "float16"),
+    (lambda d: d.update(frame_index=d["frame_index"][::-1].copy()), "strictly increasing"),
+    (lambda d: d.update(meta=np.array(json.dumps({"format": "other"}))), "format"),
+    (lambda d: d.update(meta=np.array("{not json")), "JSON"),
+])
+def test_reader_checks(tmp_path, change, message):
+    ds, pred = make_dataset(tmp_path, n_scenes=1)
+    d = dict(np.load(pred / "scene0.npz"))
+    change(d)
+    np.savez(pred / "scene0.npz", **d)
+    with pytest.raises(InputError, match=message):
+        read_bev_predictions(pred / "scene0.npz", "scene0")
+
+
+def test_not_an_npz_and_missing_scene(tmp_path, capsys):
+    ds, pred = make_dataset(tmp_path, n_scenes=2)
+    (pred / "scene0.npz").write_bytes(b"garbage")
+    with pytest.raises(InputError, match="not a readable"):
+        read_bev_predictions(pred / "scene0.npz")
+    (pred / "scene0.npz").unlink()
+    rc = main(["benchmark", str(ds), "--predictions", str(pred), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "no predictions for 1 of 2 val scenes (first: scene0.npz)" in err
+
+
+@pytest.mark.parametrize("argv", [
+    ["--methods", "overwrite,bogus"],
+    ["--methods", "overwrite,overwrite"],
+    ["--methods", ""],
+    ["--methods", "nemo"],  # nemo needs --checkpoint
+    ["--noise", "0,-1"],
+    ["--ablation", "no_such=x.pt"],
+    [],  # neither --predictions nor --frontend
+])
+def test_usage_errors_exit_2(tmp_path, argv, capsys):
+    ds, pred = make_dataset(tmp_path, n_scenes=1)
+    src = ["--predictions", str(pred)] if argv else []
+    try:
+        rc = main(["benchmark", str(ds), *src, *argv, "--quiet"])
+    except SystemExit as e:  # argparse
+        rc = e.code
+    assert rc == 2
+    assert "error" in capsys.readouterr().err
+
+
+def test_pose_noise_is_seeded_and_zero_is_identity():
+    p = _poses("x", 50)
+    assert np.array_equal(pose_noise(p, 0.0, np.random.default_rng(0)), p)
+    a = pose_noise(p, 0.5, np.random.default_rng(3))
+    b = pose_noise(p, 0.5, np.random.default_rng(3))
+    assert np.array_equal(a, b)
+    d = a - p
+    assert 0.3 < d[:, :2].std() < 0.7 and 0.3 < np.rad2deg(d[:, 2]).std() < 0.7
+
+
+def test_evaluation_region_matches_the_fusers_coverage():
+    from bddmap.nemo import Overwrite
+
+    poses = _poses("x", 5) + np.array([0.11, -0.07, 0.2])  # sub-cell and rotated
+    mask = np.broadcast_to(_fov(BEV), (5, BEV.rows, BEV.cols)).copy()
+    bounds = scene_bounds(poses, BEV)
+    s = Overwrite().stream(BEV)
+    for k in range(5):
+        s.step(np.ones((4, BEV.rows, BEV.cols), np.float32) / 4, poses[k], mask[k])
+    _, seen = s.render(bounds, BEV.resolution, return_mask=True)
+    region = evaluation_region(poses, mask, BEV, s.scene_grid(bounds, BEV.resolution))
+    assert region.shape == tuple(seen.shape)
+    assert (region ^ seen.numpy()).sum() <= 0.002 * region.sum()
+
+
+def test_frontend_checkpoint_predictions_are_cached(tmp_path, monkeypatch):
+    """--frontend runs predict_scene per scene into OUT/predictions/ and reuses the files later."""
+    import bddmap.nemo.data as data_mod
+    import bddmap.nemo.frontend as frontend_mod
+    import bddmap.nemo.predictions as pred_mod
+    from bddmap.annotation import load_annotation
+
+    ds, _ = make_dataset(tmp_path, n_scenes=2)
+    ck = tmp_path / "front.pt"
+    ck.write_bytes(b"weights")
+    calls = []
+
+    class Net:
+        def eval(self):
+            return self
+
+    def fake_predict(net, data, clip_id, quiet=True, **kw):
+        calls.append(clip_id)
+        ann = load_annotation(ds / "clips" / clip_id / "annotation.json")
+        poses = _poses("x" if clip_id == "scene0" else "y", FRAMES)
+        probs = bev_masks_batch(ann, poses, BEV, raster_style(BEV.resolution)).astype(np.float16)
+        mask = np.broadcast_to(_fov(BEV), (FRAMES, BEV.rows, BEV.cols)).copy()
+        return pred_mod.BevPredictions(clip_id, probs, mask, poses, np.arange(FRAMES, dtype=np.int64), BEV,
+                                       ORIGIN.to_json(), "fake-frontend")
+
+    monkeypatch.setattr(pred_mod, "predict_scene", fake_predict)
+    monkeypatch.setattr(frontend_mod, "load_frontend", lambda path, expected=None: (Net(), {}))
+    monkeypatch.setattr(data_mod, "NemoData", lambda root: object())
+    out = tmp_path / "out"
+    argv = ["benchmark", str(ds), "--frontend", str(ck), "--methods", "overwrite", "--noise", "0",
+            "--out", str(out), "--quiet", "--figures", "0"]
+    assert main(argv) == 0
+    assert calls == ["scene0", "scene1"] and sorted(p.name for p in (out / "predictions").glob("*.npz")) == [
+        "scene0.npz", "scene1.npz"]
+    res = json.loads((out / "results.json").read_text())
+    assert res["config"]["predictions"]["predicted_scenes"] == 2
+    assert res["results"]["scene"]["0"]["overwrite"]["all"] == pytest.approx(100.0, abs=0.05)
+    assert main(argv) == 0 and calls == ["scene0", "scene1"]  # cached: not predicted again
+    ck.write_bytes(b"other weights")
+    assert main(argv) == 0 and calls == ["scene0", "scene1", "scene0", "scene1"]  # new checkpoint: redone

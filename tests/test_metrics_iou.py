@@ -1,0 +1,103 @@
+"""HDMapNet-style IoU: known answers on hand-made masks; sums over scenes, not means."""
+
+import numpy as np
+import pytest
+
+from bddmap.metrics_iou import (IoUAccumulator, binary_counts, confusion, counts_from_confusion, iou_table,
+                                labels_from_probs)
+from bddmap.rasterize import to_onehot
+
+
+def _lab(rows):
+    return np.array(rows, np.uint8)
+
+
+def test_known_answer_one_map():
+    gt = _lab([[1, 1, 0, 0],
+               [2, 2, 0, 3],
+               [0, 0, 0, 3]])
+    pr = _lab([[1, 0, 0, 0],
+               [2, 2, 2, 3],
+               [0, 0, 0, 0]])
+    i, u = counts_from_confusion(confusion(pr, gt))
+    # divider: I 1, U 2; ped: I 2, U 3; boundary: I 1, U 2
+    assert i.tolist() == [1, 2, 1] and u.tolist() == [2, 3, 2]
+    t = iou_table(i, u)
+    assert t["classes"]["divider"]["iou"] == pytest.approx(50.0)
+    assert t["classes"]["ped_crossing"]["iou"] == pytest.approx(200 / 3)
+    assert t["classes"]["boundary"]["iou"] == pytest.approx(50.0)
+    assert t["all"] == pytest.approx((50 + 200 / 3 + 50) / 3)
+    # the same from binary masks (the multilabel path)
+    bi, bu = binary_counts(to_onehot(pr), to_onehot(gt))
+    assert bi.tolist() == i.tolist() and bu.tolist() == u.tolist()
+
+
+def test_valid_region_restricts_counts():
+    gt = _lab([[1, 1], [0, 0]])
+    pr = _lab([[1, 0], [1, 0]])
+    valid = np.array([[True, True], [False, True]])  # the wrong divider at (1, 0) is not evaluated
+    i, u = counts_from_confusion(confusion(pr, gt, valid))
+    assert (i[0], u[0]) == (1, 2)
+    i2, u2 = binary_counts(to_onehot(pr), to_onehot(gt), valid)
+    assert (i2[0], u2[0]) == (1, 2)
+
+
+def test_split_sums_intersection_and_union_not_mean_of_scenes():
+    # scene A: a big divider, perfectly found (I 90, U 90); scene B: one cell, missed (I 0, U 10)
+    gt_a = np.zeros((10, 10), np.uint8); gt_a[:9] = 1
+    gt_b = np.zeros((10, 10), np.uint8); gt_b[0] = 1
+    pr_a = gt_a.copy()
+    pr_b = np.zeros_like(gt_b)
+    acc = IoUAccumulator()
+    acc.add(pr_a, gt_a)
+    acc.add(pr_b, gt_b)
+    r = acc.result()
+    assert r["classes"]["divider"]["intersection"] == 90 and r["classes"]["divider"]["union"] == 100
+    assert r["classes"]["divider"]["iou"] == pytest.approx(90.0)  # not (100 + 0) / 2 = 50
+    assert r["samples"] == 2
+    # classes absent everywhere are undefined and left out of All
+    assert r["classes"]["ped_crossing"]["iou"] is None and r["all"] == pytest.approx(90.0)
+
+
+def test_batched_frames_equal_frame_by_frame():
+    rng = np.random.default_rng(0)
+    gt = rng.integers(0, 4, (7, 20, 30)).astype(np.uint8)
+    pr = np.where(rng.random(gt.shape) < 0.7, gt, rng.integers(0, 4, gt.shape)).astype(np.uint8)
+    valid = rng.random(gt.shape) < 0.8
+    one = IoUAccumulator()
+    for k in range(7):
+        one.add(pr[k], gt[k], valid[k])
+    allat = IoUAccumulator()
+    allat.add(pr, gt, valid)
+    assert one.intersection.tolist() == allat.intersection.tolist()
+    assert one.union.tolist() == allat.union.tolist()
+
+
+def test_labels_from_probs_argmax_and_unobserved():
+    p = np.zeros((4, 1, 4), np.float32)
+    p[:, 0, 0] = [0.1, 0.7, 0.1, 0.1]   # divider
+    p[:, 0, 1] = [0.6, 0.1, 0.2, 0.1]   # background wins
+    p[:, 0, 2] = 0.0                    # unobserved (all zero) -> background
+    p[:, 0, 3] = [0.0, 0.0, 0.0, 0.9]   # boundary, but masked out below
+    lab = labels_from_probs(p)
+    assert lab[0].tolist() == [1, 0, 0, 3]
+    lab = labels_from_probs(p, observed=np.array([[True, True, True, False]]))
+    assert lab[0].tolist() == [1, 0, 0, 0]
+
+
+def test_shape_mismatch_is_refused():
+    with pytest.raises(ValueError):
+        confusion(np.zeros((2, 2), np.uint8), np.zeros((2, 3), np.uint8))
+
+
+def test_scores_a_large_split_fast():
+    import time
+
+    rng = np.random.default_rng(1)
+    gt = rng.integers(0, 4, (100, 200, 200)).astype(np.uint8)  # 100 frames of 200 x 200
+    valid = rng.random(gt.shape) < 0.6
+    t = time.perf_counter()
+    acc = IoUAccumulator()
+    acc.add(gt, gt, valid)
+    assert time.perf_counter() - t < 5.0
+    assert acc.result()["all"] == pytest.approx(100.0)
