@@ -211,6 +211,7 @@ class SceneScore:
     region: np.ndarray | None = None
     fusion_s: float = 0.0
     scoring_s: float = 0.0
+    method_s: dict = field(default_factory=dict)  # method -> fusion seconds (step + read_ego + render)
 
 
 def score_scene(preds: BevPredictions, ann: Annotation, fusers: dict, levels: list[float], seed: int,
@@ -259,6 +260,7 @@ def score_scene(preds: BevPredictions, ann: Annotation, fusers: dict, levels: li
                 out.maps[name] = lab
             t3 = time.perf_counter()
             out.fusion_s += t2 - t1
+            out.method_s[name] = out.method_s.get(name, 0.0) + (t2 - t1)
             out.scoring_s += t3 - t2
             if tick is not None:
                 tick()
@@ -414,7 +416,7 @@ def _table(acc: IoUAccumulator) -> dict:
     return acc.result()
 
 
-def run_benchmark(cfg: BenchmarkConfig, log=print) -> dict:
+def run_benchmark(cfg: BenchmarkConfig) -> dict:
     """Score a split; writes ``results.json``, ``results.md`` and PNGs into ``cfg.out_dir()``.
 
     Raises ``ValueError`` for inconsistent options and :class:`InputError` for bad inputs.
@@ -450,12 +452,21 @@ def run_benchmark(cfg: BenchmarkConfig, log=print) -> dict:
         source = {"kind": "frontend", "predictions": str(pred_dir.resolve()),
                   **_frontend_predictions(cfg, ids, pred_dir, cfg.quiet)}
 
+    # every input checked before the (long) fusion runs: a bad file fails in seconds, not after an hour
+    for cid in progress(ids, desc="checking inputs", quiet=cfg.quiet, unit="scene"):
+        pred_path = pred_dir / f"{cid}.npz"
+        preds = read_bev_predictions(pred_path, cid)
+        ann_path = _annotation_path(cfg, pred_dir, cid)
+        _check_origin(preds, load_annotation(ann_path), ann_path, pred_path)
+        del preds
+
     bar = progress(total=len(ids) * len(levels) * len(fusers), desc="benchmark", quiet=cfg.quiet, unit="run")
     acc: dict = {}
     per_scene: dict = {}
     kept: list[SceneScore] = []
     frontends, grids, styles = set(), {}, {}
     fusion_s = scoring_s = load_s = 0.0
+    method_s: dict = {}
     frames_total = 0
     for i, cid in enumerate(ids):
         t0 = time.perf_counter()
@@ -474,6 +485,8 @@ def run_benchmark(cfg: BenchmarkConfig, log=print) -> dict:
         sc = score_scene(preds, ann, fusers, levels, cfg.seed, style=style, keep_maps=i < cfg.figures,
                          tick=lambda: bar.update(1))
         fusion_s += sc.fusion_s
+        for m, v in sc.method_s.items():
+            method_s[m] = method_s.get(m, 0.0) + v
         scoring_s += sc.scoring_s
         frames_total += sc.frames
         ps = {"frames": sc.frames, "cells_evaluated": sc.cells, "annotation": str(ann_path), "ego": {}, "scene": {}}
@@ -539,7 +552,8 @@ def run_benchmark(cfg: BenchmarkConfig, log=print) -> dict:
     results["figures"] = figs
     fig_s = time.perf_counter() - t0
     results["timing"] = {"total_s": round(time.perf_counter() - t_start, 3), "load_s": round(load_s, 3),
-                         "fusion_s": round(fusion_s, 3), "scoring_s": round(scoring_s, 3),
+                         "fusion_s": round(fusion_s, 3),
+                         "fusion_s_per_method": {m: round(v, 3) for m, v in method_s.items()}, "scoring_s": round(scoring_s, 3),
                          "figures_s": round(fig_s, 3), "scenes": len(ids), "frames": frames_total,
                          "fusion_runs": len(ids) * len(levels) * len(fusers)}
     md = results_markdown(results)

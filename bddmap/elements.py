@@ -52,6 +52,7 @@ class ElementsConfig:
     det_resolution: float = 0.1  # m per pixel of the per-frame ground patch
     acc_resolution: float = 0.1  # m per cell of the accumulator (a multiple of det_resolution)
     paint_max_width: float = 0.7  # top-hat square (m): bright marks narrower than this are paint
+    ground_width: float = 1.2  # m: square of the opening that removes paint from the ground (road surface test)
     paint_contrast: float = 16.0  # paint is brighter than the ground around it by this (grey levels) ...
     paint_contrast_rel: float = 0.22  # ... and by this fraction of the ground's grey
     yellow_rb: float = 45.0  # yellow paint: red - blue above this (levels)
@@ -68,11 +69,15 @@ class ElementsConfig:
     double_dip: float = 0.1  # ... and so is one painted band whose mean grey across dips this much between two peaks
     min_divider_length: float = 4.0  # m: shorter instances are dropped
     solid_coverage: float = 0.6  # painted fraction of its length above which a line is solid
+    extend_solid: float = 4.0  # m: a line ending this close to the edge of the seen area goes on to it ...
+    extend_dashed: float = 10.0  # ... a dashed one (the next dash may lie beyond the edge)
     # ---- boundaries
     road_chroma: float = 14.0  # road surface is grey: chroma below this
     road_open: float = 1.0  # m: radius of the opening that smooths the road surface (cuts thin leaks)
     shoulder_max: float = 1.2  # m: road beyond the outermost solid line reaches at most this far
     min_boundary_length: float = 4.0  # m
+    boundary_gap: float = 10.0  # m: outline pieces this close that continue each other are one boundary
+    extend_boundary: float = 5.0  # m: like extend_solid, for boundaries
     # ---- crossings
     stripe_min_width: float = 0.3  # m: paint pieces at least this wide are crossing stripes
     min_stripes: int = 3  # a crossing has at least this many stripes
@@ -83,6 +88,19 @@ class ElementsConfig:
     def to_json(self) -> dict:
         return asdict(self)
 
+    def check(self) -> "ElementsConfig":
+        """Raise ``BddmapError`` naming the first unusable field."""
+        f = self.acc_resolution / self.det_resolution
+        if not (self.det_resolution > 0 and f >= 1 and abs(f - round(f)) < 1e-6):
+            raise BddmapError("invalid elements config: acc_resolution must be a whole multiple of det_resolution")
+        if self.frame_step < 1 or self.min_visits < 1:
+            raise BddmapError("invalid elements config: frame_step and min_visits must be at least 1")
+        if not 0 < self.paint_ratio <= 1:
+            raise BddmapError("invalid elements config: paint_ratio must be in (0, 1]")
+        if self.max_range <= self.min_range or self.max_lateral <= 0:
+            raise BddmapError("invalid elements config: empty ground footprint (max_range, min_range, max_lateral)")
+        return self
+
     @classmethod
     def from_json(cls, d: dict) -> "ElementsConfig":
         """Build from a dict; unknown keys are refused."""
@@ -90,7 +108,7 @@ class ElementsConfig:
         unknown = sorted(set(d) - names)
         if unknown:
             raise BddmapError(f"invalid elements config: unknown key {unknown[0]!r}")
-        return cls(**d)
+        return cls(**d).check()
 
 
 @dataclass(frozen=True)
@@ -174,7 +192,7 @@ def run_stage(clip, config: ElementsConfig = ElementsConfig(), force: bool = Fal
 
     manifest = load_manifest(clip)
     video, _ = source_paths(clip, manifest)
-    stage_cfg = {"elements": config.to_json()}
+    stage_cfg = {"elements": config.check().to_json()}
     inputs = {"video": video, "trajectory": clip.path("trajectory"), "calibration": clip.path("calibration")}
     if clip.exists("pixelmap_meta"):
         inputs["pixelmap_meta"] = clip.path("pixelmap_meta")

@@ -13,8 +13,9 @@ evidence lies exactly on ``pixelmap.png``), and three things are measured per pi
 * **yellow**: paint whose red minus blue exceeds ``yellow_rb``.
 * **grey**: the plain grey level (its mean across a line tells a double line from a
   single one);
-* **background**: the opening itself (the ground with its paint removed) and its
-  chroma ``max(|B - G|, |R - G|)``; the road surface is classified from their means
+* **background**: an opening with a wider square (``ground_width``, 1.2 m: far lines
+  look wide) -- the ground with its paint removed -- and the chroma
+  ``max(|B - G|, |R - G|)`` of the smoothed frame; the road surface is classified from their means
   at the end of the clip (``bddmap.elements_vector.road_mask``).
 
 The patch is pooled by ``acc_resolution / det_resolution`` (2) into the cells of an
@@ -86,9 +87,12 @@ def detect_frame(frame: np.ndarray, pose, fp: IpmFootprint, cfg) -> FrameEvidenc
         return None
     sm = cv2.blur(patch, (3, 3))
     gray = cv2.cvtColor(sm, cv2.COLOR_BGR2GRAY)
-    bg = cv2.morphologyEx(gray, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
-    top = cv2.subtract(gray, bg)
-    thr = np.maximum(np.float32(cfg.paint_contrast), bg.astype(np.float32) * np.float32(cfg.paint_contrast_rel))
+    opened = cv2.morphologyEx(gray, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
+    top = cv2.subtract(gray, opened)
+    # the paint-free ground for the road surface: a wider opening (far lines look wide)
+    kb = max(k, int(round(cfg.ground_width / cfg.det_resolution)) | 1)
+    bg = cv2.morphologyEx(opened, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (kb, kb))) if kb > k else opened
+    thr = np.maximum(np.float32(cfg.paint_contrast), opened.astype(np.float32) * np.float32(cfg.paint_contrast_rel))
     paint = (top > thr) & (valid_e > 0)
     b, g, r = cv2.split(sm)
     rb = cv2.subtract(r, b)

@@ -107,11 +107,11 @@ def truth_clip_folder(root, clip_id: str, clip_dir, force: bool = False) -> Clip
 
 
 # --------------------------------------------------------------------------- the evaluated area
-def seen_area(clip: ClipDir, step: int = 4, simplify: float = 0.2):
-    """World area shown by the clip's pixel map (source != none), a shapely (Multi)Polygon.
-
-    The source raster is reduced by ``step`` (a cell is seen when any of its pixels is).
-    """
+def seen_area(clip: ClipDir, step: int = 4, simplify: float = 0.2, inset: float = 1.0):
+    """World area shown by the clip's pixel map (source != none), ``inset`` m in from its
+    edge (a curb right at the edge of the view is not really shown), a shapely
+    (Multi)Polygon.  The source raster is reduced by ``step`` (a cell is seen when any of
+    its pixels is)."""
     import cv2
     import shapely
     from shapely.geometry import Polygon
@@ -143,7 +143,10 @@ def seen_area(clip: ClipDir, step: int = 4, simplify: float = 0.2):
             for hp in holes:
                 outer = outer.difference(hp.buffer(-step * meta["resolution"] / 2))
             polys.append(outer)
-    return shapely.union_all(polys).simplify(simplify) if polys else Polygon()
+    if not polys:
+        return Polygon()
+    area = shapely.union_all(polys)
+    return (area.buffer(-inset) if inset > 0 else area).simplify(simplify)
 
 
 def truth_in_area(truth: Annotation, area, min_length: float = 2.0, min_crossing_frac: float = 0.5) -> Annotation:

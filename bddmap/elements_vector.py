@@ -1,32 +1,23 @@
 """Vectorization of the accumulated ground evidence into map elements (the elements stage).
 
 Input: an :class:`bddmap.elements_detect.EvidenceGrid` (0.1 m world cells with
-visit / paint / yellow counts and the mean paint-free ground) and the clip's poses.
-Output: ``bddmap.annotation.Element`` instances in the world frame.  Steps
-(``data_spec/elements.md``):
+visit / paint / yellow counts and mean ground, chroma and grey) and the clip's poses.
+Output: ``bddmap.annotation.Element`` instances in the world frame.  The method,
+its parameters (``bddmap.elements.ElementsConfig``) and the attributes are
+documented in ``data_spec/elements.md``; in short:
 
-1. **paint cells**: seen by ``min_visits`` frames and painted in ``paint_ratio`` of them;
-   8-connected pieces shorter than ``min_piece_length`` are dropped;
-2. **centre lines**: per piece, geodesic distance (Dijkstra over the cells) from one
-   end; cells binned every 0.5 m of it and averaged -> an ordered polyline (works for
-   dashes, long curved solid lines and merged double lines alike);
-3. **crossings**: pieces wider than ``stripe_min_width`` and 1.2-5 m long, in groups of
-   ``min_stripes`` parallel neighbours -> one oriented rectangle (ped_crossing);
-4. **linking**: piece ends are joined across gaps (dash gaps, occlusions) when the gap
-   continues both pieces' directions -- the chord of a circular arc bisects its end
-   tangents, so the sideways miss is ``gap * |sin(chord - mean tangent)|`` -- greedily by
-   miss, each end once, no cycles;
-5. **instances**: chains of pieces; parallel chains within ``double_max_sep`` merge
-   into one double line; style from the painted fraction of the length (solid /
-   dashed) or the merge (double), colour from the yellow votes; chains must have road
-   on both sides (a curb ridge has not);
-6. **road surface**: cells whose paint-free ground is darker than an Otsu threshold and
-   grey (``road_chroma``), or paint; solid lines cut it, the pieces touching the driven
-   path form the road, shoulders beyond the outermost lines are kept up to
-   ``shoulder_max`` from them (a shadow on the sidewalk looks like asphalt; this cuts it
-   off); its outline where the outside was seen too -> boundaries;
-7. every line: smoothed (Gaussian, ``smooth_sigma`` along the arc length) and
-   resampled every ``vertex_spacing`` m; a confidence from its length and support.
+1. paint cells (seen by ``min_visits`` frames, painted in ``paint_ratio`` of them)
+   -> 8-connected pieces -> centre lines (:func:`paint_pieces`: geodesic distance from
+   one end, cells averaged per 0.5 m; short pieces are principal-axis segments);
+2. groups of parallel wide stripes -> pedestrian crossings (:func:`find_crossings`);
+3. pieces linked across gaps along their direction (:func:`link_pieces`);
+4. the road surface (:func:`road_like`, :func:`edge_bands`, :func:`road_mask`):
+   grey, dark ground connected to the driven path, cut off beyond the outermost
+   solid lines (shadows on the sidewalk look like asphalt);
+5. dividers: chains inside the road, doubles merged, style / colour measured, ends
+   carried on to the edge of the seen area (:func:`extend_to_unseen`);
+6. boundaries: the road's outline where its outside was seen (:func:`boundaries_from_road`);
+7. every line smoothed along its arc length and resampled every ``vertex_spacing`` m.
 
 Convention: rasters are the evidence grid's written extent (``EvidenceGrid.grid()``,
 a ``PixelmapGrid``: cell (u = col, v = row) at world ``(x0 + r u, y0 - r v)``).
@@ -359,9 +350,14 @@ def _disk(radius_cells: float) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
 
 
-def road_like(d: dict, paint: np.ndarray, path_cells: np.ndarray, cfg) -> tuple[np.ndarray, dict]:
-    """Cells that look like road surface (bool): grey, darker than an Otsu threshold
-    of the clip's paint-free ground (bounded by the asphalt grey on the driven path), or paint."""
+def road_like(d: dict, paint: np.ndarray, path_cells: np.ndarray, cfg, ahead_cells=None) -> tuple[np.ndarray, dict]:
+    """Cells that look like road surface (bool) and a report.
+
+    Road-like: seen, grey (chroma < ``road_chroma``; paint and the colour halo of a
+    yellow line count as grey) and a paint-free ground darker than an Otsu threshold of
+    the clip's seen ground, bounded by the asphalt on the driven path
+    (``path_cells``; ``ahead_cells`` when the path itself was hardly seen): at least
+    median + 3 robust sigma and 1.12 x median, at most 1.8 x median."""
     seen = d["seen"] > 0
     bg, ch = d["bg"], d["chroma"]
     grey = seen & (ch < cfg.road_chroma)
@@ -370,11 +366,21 @@ def road_like(d: dict, paint: np.ndarray, path_cells: np.ndarray, cfg) -> tuple[
         return np.zeros(seen.shape, bool), {"road_threshold": None}
     th, _ = cv2.threshold(vals.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
     info = {}
-    pc = _inside(path_cells, seen.shape)
-    path_vals = bg[pc[:, 1], pc[:, 0]][seen[pc[:, 1], pc[:, 0]]] if len(pc) else np.zeros(0)
+
+    def values(cells):
+        pc = _inside(cells, seen.shape)
+        return bg[pc[:, 1], pc[:, 0]][seen[pc[:, 1], pc[:, 0]]] if len(pc) else np.zeros(0)
+
+    path_vals = values(path_cells)
+    if len(path_vals) < 50 and ahead_cells is not None:
+        path_vals = np.r_[path_vals, values(ahead_cells)]
     if len(path_vals) > 20:
+        # the asphalt on the driven path bounds it: well above the asphalt's own spread
+        # (Otsu splits the asphalt itself when little else was seen), below 1.8x asphalt
         asphalt = float(np.median(path_vals))
-        th = float(np.clip(th, asphalt * 1.12, asphalt * 1.8))
+        mad = 1.4826 * float(np.median(np.abs(path_vals - asphalt)))
+        lo = max(asphalt * 1.12, asphalt + 3.0 * mad)
+        th = float(np.clip(th, lo, max(lo, asphalt * 1.8)))
         info["asphalt_grey"] = round(asphalt, 1)
     info["road_threshold"] = round(float(th), 1)
     dark = bg < th
@@ -395,11 +401,12 @@ def edge_bands(r0: np.ndarray, grid, lines: list[np.ndarray], cfg, crossings=())
 
     ``r0`` are the road-like cells or paint.  A solid line is an edge line when they
     continue on one side of it (>= 70 % of its stations at 1.0-2.2 m) and not on the
-    other (<= 50 %).  Its shoulder
-    width is the median distance from the line to the first non-road cell on the outer
-    side; everything from ``shoulder + 0.3 m`` to ``+ 8 m`` beyond the line (its ends
-    trimmed by 6 m, where junction corners begin) is excluded from the road, which cuts
-    off shadows on the sidewalk that look like asphalt."""
+    other (<= 50 %).  Its shoulder width is the median distance from the line to the
+    first non-road cell on the outer side; everything from ``shoulder + 0.3 m`` to
+    ``+ 8.3 m`` beyond the line is excluded from the road, which cuts off shadows on the
+    sidewalk that look like asphalt.  The band stops 6 m short of a line end near a
+    crossing (junction corners begin there) and reaches 2 m past other ends (bridging
+    gaps between pieces of one line).  Returns (bands, per edge line {side, shoulder_m})."""
     import shapely
     from shapely.ops import substring
 
@@ -513,8 +520,10 @@ def boundaries_from_road(road: np.ndarray, seen: np.ndarray, grid, cfg) -> list[
         if not good.any():
             continue
         runs = _runs(good)
-        if good.all():  # a closed outline seen all round (an island): cut it open once
-            runs = [(0, len(pts))]
+        if good.all():
+            if not is_hole:
+                continue  # a road seen all round with no way on: a misclassified blob
+            runs = [(0, len(pts))]  # an island seen all round: cut its outline open once
         elif len(runs) > 1 and runs[0][0] == 0 and runs[-1][1] == len(pts):
             a0, a1 = runs.pop()
             b0, b1 = runs.pop(0)
@@ -525,6 +534,22 @@ def boundaries_from_road(road: np.ndarray, seen: np.ndarray, grid, cfg) -> list[
             if len(seg) * res < cfg.min_boundary_length * 0.7:
                 continue
             out.append(_world(grid, seg[:, 1].astype(float), seg[:, 0].astype(float)))
+    return out
+
+
+def join_boundaries(runs: list[np.ndarray], cfg) -> list[np.ndarray]:
+    """Join outline runs that continue each other across short gaps (an occluded or
+    unseen stretch of the same road edge): the divider linking with ``boundary_gap``."""
+    from dataclasses import replace
+
+    if len(runs) < 2:
+        return runs
+    lcfg = replace(cfg, link_gap=cfg.boundary_gap, link_lateral=0.5, link_angle_deg=20.0)
+    # the linker needs clean end directions: a lightly smoothed copy of each run
+    sm = [smooth_polyline(r, 0.5, 0.5) if len(r) > 2 else r for r in runs]
+    out = []
+    for ch in link_pieces(sm, lcfg):
+        out.append(np.vstack([sm[p][::-1] if rev else sm[p] for p, rev in ch]))
     return out
 
 
@@ -542,6 +567,33 @@ def _chain_polyline(chain, lines) -> tuple[np.ndarray, float]:
         parts.append(l)
         painted += float(_arclen(l)[-1])
     return np.vstack(parts), painted
+
+
+def extend_to_unseen(line: np.ndarray, visited: np.ndarray, blocked, grid, max_ext: float, step: float = 0.2):
+    """Extend the ends of ``line`` straight on to the edge of the area any frame saw, when
+    that edge is at most ``max_ext`` m away (the line goes on where nothing was seen: the
+    map should show it up to there) and no ``blocked`` cell (a crossing) is on the way.
+    Returns (line, number of ends extended)."""
+    if max_ext <= 0 or len(line) < 2:
+        return line, 0
+    out, n = line, 0
+    for at_end in (False, True):
+        p = out[-1] if at_end else out[0]
+        t = _end_tangent(out, at_end, reach=3.0)
+        ds = np.arange(step, max_ext + 1e-9, step)
+        q = p + ds[:, None] * t
+        vis = _sample_mask(visited.astype(np.uint8), grid, q)
+        if vis.all():
+            continue  # seen all the way: the line really ends here
+        k = int(np.argmin(vis))  # first unseen sample
+        if blocked is not None and _sample_mask(blocked.astype(np.uint8), grid, q[: k + 1]).any():
+            continue
+        if k == 0:
+            continue
+        new = q[k - 1]
+        out = np.vstack([out, new]) if at_end else np.vstack([new, out])
+        n += 1
+    return out, n
 
 
 def _sample_mask(mask: np.ndarray, grid, xy: np.ndarray) -> np.ndarray:
@@ -650,10 +702,14 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
     # path cells (for the road surface)
     P = poses[np.all(np.isfinite(poses), axis=1)]
     path = resample_polyline(P[:, :2], 0.5) if len(P) >= 2 else P[:, :2]
+    # the ground 3-6 m ahead of the car: the asphalt reference when the path itself was
+    # hardly seen (a short clip: the ground under the car is seen before it gets there)
+    ahead = [P[:, :2] + dist * np.c_[np.cos(P[:, 2]), np.sin(P[:, 2])] for dist in (3.0, 4.5, 6.0)]
     path_cells = _cells(g, path)
-    r0, rinfo = road_like(d, paint, path_cells, cfg)
+    ref_cells = np.unique(np.round(_cells(g, np.vstack(ahead))), axis=0)  # each cell once (stops)
+    r0, rinfo = road_like(d, paint, path_cells, cfg, ref_cells)
     stats: dict = {"paint_m2": round(float(paint.sum()) * res * res, 1), **rinfo}
-    lab, pieces = paint_pieces(paint, g, max(2, int(round(cfg.min_piece_length * 0.1 / (res * res)))))
+    _, pieces = paint_pieces(paint, g, max(2, int(round(cfg.min_piece_length * 0.1 / (res * res)))))
     pieces = [p for p in pieces if p["length"] >= cfg.min_piece_length]
     stats["pieces"] = len(pieces)
     crossings, used = find_crossings(pieces, cfg)
@@ -716,9 +772,15 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
             n_off_road += 1
     items = _merge_doubles(kept, cfg)
     gray = d["gray"].astype(np.float32)
+    visited = d["visits"] > 0
+    blocked = _fill_polys(visited.shape, g, [c.buffer(0.5) for c in crossings]) if crossings else None
+    n_extended = 0
     for it in items:
         cov = it["painted"] / it["length"]
-        line = smooth_polyline(it["line"], cfg.smooth_sigma, cfg.vertex_spacing)
+        dashed = cov < cfg.solid_coverage
+        line, k = extend_to_unseen(it["line"], visited, blocked, g, cfg.extend_dashed if dashed else cfg.extend_solid)
+        n_extended += k
+        line = smooth_polyline(line, cfg.smooth_sigma, cfg.vertex_spacing)
         dip = None
         if cov >= cfg.solid_coverage and not it["double"]:
             pr = cross_profile(gray, seen, g, line)
@@ -729,9 +791,10 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
         yel = it["yellow_votes"] / max(it["paint_votes"], 1.0)
         attrs = {"style": style, "color": "yellow" if yel >= 0.5 else "white", "coverage": round(cov, 3),
                  "width": round(min(it["width"], 1.0), 3), "pieces": it["pieces"], "length_m": round(it["length"], 2)}
-        conf = _confidence(it["length"], it["support"] * (1.0 if style != "dashed" else 1.0), 12.0)
+        conf = _confidence(it["length"], it["support"], 12.0)
         elements.append(("divider", LineString(line), attrs, conf))
     stats["dividers_off_road"] = n_off_road
+    stats["divider_ends_extended"] = n_extended
 
     # ------------------------------------------------------------ crossings
     for poly in crossings:
@@ -739,7 +802,10 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
         elements.append(("ped_crossing", poly, attrs, _confidence(poly.area, 0.8, 6.0)))
 
     # ------------------------------------------------------------ boundaries
-    for b in boundaries_from_road(road, seen, g, cfg):
+    runs = boundaries_from_road(road, seen, g, cfg)
+    stats["boundary_runs"] = len(runs)
+    for b in join_boundaries(runs, cfg):
+        b, _ = extend_to_unseen(b, visited, None, g, cfg.extend_boundary)
         line = smooth_polyline(b, cfg.smooth_sigma, cfg.vertex_spacing)
         L = float(_arclen(line)[-1])
         if L < cfg.min_boundary_length:

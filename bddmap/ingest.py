@@ -27,7 +27,7 @@ from .clipdir import ClipDir, file_fingerprint
 from .errors import InputError, RejectedClip
 from .info import BDD_ID, check_info_matches, find_info, read_info
 from .schemas import validate
-from .video import count_frames, probe
+from .video import count_decodable, probe
 
 __all__ = [
     "IngestConfig",
@@ -122,7 +122,7 @@ def ingest(
 
     t_start = time.perf_counter()
     meta = probe(video)
-    decoded = count_frames(video, meta.frame_count, quiet=quiet)
+    decoded = count_decodable(video, meta.frame_count, quiet=quiet)
     if decoded == 0:
         raise InputError("video is corrupt: no frame decodes", video)
     missing = meta.frame_count - decoded

@@ -80,6 +80,7 @@ class TiledMosaic:
         """Write ``patch`` (h, w, 3) where ``valid`` (h, w) at grid (row0, col0); returns pixels written."""
         if index >= SOURCE_NONE:
             raise ValueError(f"frame index {index} does not fit uint16 source map")
+        valid = np.ascontiguousarray(valid, dtype=bool)
         rows, cols = np.nonzero(valid.any(axis=1))[0], np.nonzero(valid.any(axis=0))[0]
         if len(rows) == 0:
             return 0
@@ -98,9 +99,10 @@ class TiledMosaic:
                     continue
                 img, src = self._tile((tr, tc))
                 tr_, tc_ = slice(gr0 - tr * T, gr1 - tr * T + 1), slice(gc0 - tc * T, gc1 - tc * T + 1)
-                np.copyto(img[tr_, tc_], patch[pr, pc], where=m[..., None])
-                src[tr_, tc_][m] = index
-                n += int(m.sum())
+                # OpenCV's masked copy and np.putmask are ~8x faster than boolean indexing
+                cv2.copyTo(patch[pr, pc], m.view(np.uint8), img[tr_, tc_])
+                np.putmask(src[tr_, tc_], m, index)
+                n += int(np.count_nonzero(m))
         if self.extent is None:
             self.extent = (r_lo, r_hi, c_lo, c_hi)
         else:

@@ -13,25 +13,28 @@ Method (data_spec/refine.md):
 
 1. **BEV patches** (pass 1, streaming): every ``step``-th frame is warped once into its
    own ego ground grid (``ego_from_bev``: ego x in [x_min, x_max] forward, y in
-   [-y_max, y_max] left, ``resolution`` m per cell) and kept in a ring buffer spanning the
-   longest lag; memory is bounded by the lag, not the clip.
-2. **Pairwise registration**: frame i against each earlier frame j = i - lag (lags in
-   frames): patch i is carried into frame j's grid with the current poses
-   (``bev_j_from_bev_i``), both are band-passed (difference of Gaussians, so paint edges
-   and asphalt grain dominate over exposure and shading), multiplied by their
-   feathered common footprint, and phase-correlated inside a search window of
+   [-y_max, y_max] left, ``resolution`` m per cell), band-passed (difference of
+   Gaussians, so paint edges and asphalt grain dominate over exposure and shading) and
+   kept in a ring buffer spanning the longest lag; memory is bounded by the lag.
+2. **Pairwise registration**: frame i against each earlier frame j = i - lag: patch i
+   is carried into frame j's grid with the current poses (``bev_j_from_bev_i``), both
+   are multiplied by their feathered common footprint and phase-correlated inside
    +-``max_shift_m``.  The sub-pixel peak gives the shift ``s`` of frame i's content
    relative to frame j's (metres, world axes), the peak-to-sidelobe ratio its
-   confidence, and the spread of the correlation peak a 2x2 covariance (a ridge, e.g.
-   only solid lines, makes the along-line component weak instead of wrong).
-3. **Fusion**: per-frame corrections ``c_i = (dx, dy, dyaw)`` (world) minimise
-   ``sum_pairs |L_ij^T (dt_i - dt_j + dyaw_i J(m - t_i) - dyaw_j J(m - t_j) + s_ij)|^2``
-   (m = overlap centre, J = rotation by +90 deg, L_ij the Cholesky factor of the
-   pair's information) ``+ |c_i / sigma_prior|^2`` (GPS: corrections stay small)
-   ``+ |(c_{i-1} - 2 c_i + c_{i+1}) / sigma_smooth|^2`` (the GPS error is smooth), solved
-   exactly (``scipy.sparse.linalg.spsolve`` on the normal equations) and re-weighted (Huber) to drop bad matches
-   (moving vehicles, repeated patterns).  Frames between registered ones are carried by
-   the smoothness term.
+   confidence, and the spread of the peak a 2x2 covariance (a ridge, e.g. only solid
+   lines, makes the along-line component weak instead of wrong).  ECC (Euclidean)
+   started there adds the relative rotation ``yaw``.
+3. **Fusion** (``fuse``): per-frame corrections ``c_i = (dx, dy, dyaw)`` (world) and three
+   global calibration terms (kappa, delta, beta) minimise
+   ``sum_pairs |L_ij^T (dt_i - dt_j + dyaw_i J(m - t_i) - dyaw_j J(m - t_j) + s_ij
+   - kappa d_ij - delta J(d_ij))|^2 + ((dyaw_i - dyaw_j + yaw_ij - beta dpsi_ij) / sigma_yaw)^2``
+   (m = overlap centre, d_ij = t_i - t_j, J = rotation by +90 deg, L_ij the Cholesky
+   factor of the pair's information) ``+ |c_i / sigma_prior|^2`` (GPS)
+   ``+ |(dt_{i+L} - dt_i) / sigma_rel_prior|^2`` (GPS displacement over L frames)
+   ``+ |(c_{i-1} - 2 c_i + c_{i+1}) / sigma_smooth|^2``; solved exactly
+   (``scipy.sparse.linalg.spsolve`` on the normal equations) and re-weighted (Huber)
+   to drop bad matches (moving vehicles, repeated patterns).  Frames between
+   registered ones are carried by the smoothness term.
 4. The pixel map is then built with ``poses + c`` (bddmap.pixelmap.run_stage).
 
 Qt-free; numpy, scipy, OpenCV only.
@@ -53,21 +56,23 @@ from .geometry import image_from_ego_ground, transform_points, world_from_ego
 class RefineConfig:
     resolution: float = 0.05  # m per BEV cell used for registration
     x_min: float = 3.0  # BEV patch: ego x (forward) in [x_min, x_max] (m) ...
-    x_max: float = 16.0  # ... the far field is too blurry along-track to register
+    x_max: float = 22.0  # ... (the pixel map's max_range)
     y_max: float = 8.0  # ... and ego y in [-y_max, y_max] (m)
     step: int = 3  # register every step-th frame
-    lags: tuple[int, ...] = (15, 30, 45)  # frame lags to register against (multiples of step)
-    min_overlap_m2: float = 25.0  # skip pairs whose common footprint is smaller
+    lags: tuple[int, ...] = (9, 15, 30, 45)  # frame lags to register against (multiples of step)
+    min_overlap_m2: float = 15.0  # skip pairs whose common footprint is smaller
     max_shift_m: float = 1.5  # search window (+-) of the phase correlation
     min_psr: float = 7.0  # peak-to-sidelobe ratio below this: no match
     sigma_match_m: float = 0.04  # std of a perfect match (m)
     sigma_prior_m: float = 3.0  # std of the GPS trajectory's error (corrections pulled to 0)
-    sigma_prior_yaw_deg: float = 2.0
-    sigma_smooth_m: float = 0.004  # std of the second difference of the correction per frame (m)
+    sigma_prior_yaw_deg: float = 1.0
+    sigma_smooth_m: float = 0.001  # std of the second difference of the correction per frame (m)
     sigma_smooth_yaw_deg: float = 0.02
     estimate_yaw: bool = True  # refine each match by ECC (rotation + translation)
     max_yaw_deg: float = 3.0  # ... and reject it beyond this relative rotation
-    sigma_match_yaw_deg: float = 0.05  # std of a matched relative yaw
+    sigma_match_yaw_deg: float = 0.15  # std of a matched relative yaw
+    rel_prior_lag: int = 30  # frames: the GPS displacement over this lag ...
+    sigma_rel_prior_m: float = 0.1  # ... is trusted to this std (m); 0 = off
     calibration_terms: bool = True  # fit a global IPM scale and mount-yaw error alongside (see fuse)
     sigma_calib_scale: float = 0.1  # prior std of that scale error (fraction)
     sigma_calib_yaw_deg: float = 5.0  # ... and of that mount-yaw error
@@ -239,16 +244,25 @@ class PairMeasurement:
     yaw: float | None = None
 
 
-def ecc_euclidean(a: np.ndarray, b: np.ndarray, mask: np.ndarray, shift0: np.ndarray, iterations: int = 40):
+def ecc_euclidean(a: np.ndarray, b: np.ndarray, mask: np.ndarray, shift0: np.ndarray, iterations: int = 30,
+                  half: bool = True):
     """Refine ``b(W p) ~ a(p)`` with W Euclidean (rotation + translation) by OpenCV's ECC,
-    starting from the translation ``shift0`` (2,) px.  Returns W (2, 3) or None."""
-    W = np.array([[1.0, 0.0, shift0[0]], [0.0, 1.0, shift0[1]]], np.float32)
+    starting from the translation ``shift0`` (2,) px.  ``half``: solve on 2x downsampled
+    images (4x faster).  Returns W (2, 3) in full-resolution pixels, or None."""
+    s = 0.5 if half else 1.0
+    if half:
+        a, b = cv2.pyrDown(a), cv2.pyrDown(b)
+        mask = cv2.resize(mask.astype(np.uint8), (a.shape[1], a.shape[0]), interpolation=cv2.INTER_NEAREST)
+    # pixel centres: x_half = (x_full - 0.5) / 2 ... close enough to x_full / 2 for the rotation
+    W = np.array([[1.0, 0.0, shift0[0] * s], [0.0, 1.0, shift0[1] * s]], np.float32)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, 1e-4)
     try:
         _, W = cv2.findTransformECC(a, b, W, cv2.MOTION_EUCLIDEAN, crit, mask.astype(np.uint8), 3)
     except cv2.error:
         return None
-    return W.astype(float)
+    W = W.astype(float)
+    W[:, 2] /= s
+    return W
 
 
 def register_pair(i: int, j: int, patch_i, patch_j, pose_i, pose_j, cfg: RefineConfig) -> PairMeasurement | None:
@@ -329,6 +343,10 @@ def register_frames(frames: Iterable[tuple[int, np.ndarray]], poses: np.ndarray,
 
 
 # --------------------------------------------------------------------------- fusion
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
 def _J(v: np.ndarray) -> np.ndarray:
     """Rotate (..., 2) by +90 deg: d(R(yaw) p)/dyaw = J(R p)."""
     return np.stack([-v[..., 1], v[..., 0]], axis=-1)
@@ -372,10 +390,19 @@ def fuse(poses: np.ndarray, pairs: list[PairMeasurement], cfg: RefineConfig = Re
         for d in range(3):
             w = 1.0 / ss[d]
             add([(3 * (k - 1) + d, w), (3 * k + d, -2 * w), (3 * (k + 1) + d, w)], 0.0)
-    n_cal = 2 if cfg.calibration_terms else 0
-    if n_cal:  # global (kappa, delta): IPM scale and mount-yaw error of the calibration
+    # the GPS trajectory's relative displacement over rel_prior_lag frames is good to ~sigma_rel_prior_m
+    Lr = int(cfg.rel_prior_lag)
+    if Lr > 0 and cfg.sigma_rel_prior_m > 0:
+        w = 1.0 / cfg.sigma_rel_prior_m
+        for k in range(n - Lr):
+            if idx[k + Lr] - idx[k] == Lr:
+                for d in range(2):
+                    add([(3 * (k + Lr) + d, w), (3 * k + d, -w)], 0.0)
+    n_cal = 3 if cfg.calibration_terms else 0
+    if n_cal:  # global (kappa, delta, beta): IPM scale, mount-yaw and turn-scale error of the calibration
         add([(3 * n, 1.0 / cfg.sigma_calib_scale)], 0.0)
         add([(3 * n + 1, 1.0 / np.radians(cfg.sigma_calib_yaw_deg))], 0.0)
+        add([(3 * n + 2, 1.0 / cfg.sigma_calib_scale)], 0.0)
     n_fixed = eq[0]
     fixed = (list(rows), list(cols), list(vals), list(rhs))
     P = [(p, col[p.i], col[p.j]) for p in pairs if col[p.i] >= 0 and col[p.j] >= 0]
@@ -405,15 +432,18 @@ def fuse(poses: np.ndarray, pairs: list[PairMeasurement], cfg: RefineConfig = Re
                 if cfg.calibration_terms:  # - kappa d - delta J(d)
                     terms += [(3 * n, -float(Lw[e] @ dd)), (3 * n + 1, -float(Lw[e] @ _J(dd)))]
                 add(terms, -float(Lw[e] @ p.shift_world))
-            if p.yaw is not None:  # dyaw_i - dyaw_j + yaw = 0
+            if p.yaw is not None:  # dyaw_i - dyaw_j + yaw - beta dpsi = 0
                 wy = np.sqrt(rw) * ly
-                add([(3 * ci + 2, wy), (3 * cj + 2, -wy)], -wy * p.yaw)
+                terms = [(3 * ci + 2, wy), (3 * cj + 2, -wy)]
+                if n_cal:
+                    terms.append((3 * n + 2, -wy * _wrap(poses[p.i, 2] - poses[p.j, 2])))
+                add(terms, -wy * p.yaw)
         A = coo_matrix((vals, (rows, cols)), shape=(eq[0], 3 * n + n_cal)).tocsc()
         # normal equations: banded (smoothness) + sparse pair blocks, small (3 N); exact solve
         x = spsolve((A.T @ A).tocsc(), A.T @ np.asarray(rhs))
         # Huber re-weighting on the whitened residual of each pair
         c = x[: 3 * n].reshape(n, 3)
-        kappa, delta = (x[3 * n], x[3 * n + 1]) if n_cal else (0.0, 0.0)
+        kappa, delta, beta = (x[3 * n], x[3 * n + 1], x[3 * n + 2]) if n_cal else (0.0, 0.0, 0.0)
         for k, ((p, ci, cj), L) in enumerate(zip(P, Ls)):
             r = (c[ci, :2] - c[cj, :2] + c[ci, 2] * _J(p.centre_world - poses[p.i, :2])
                  - c[cj, 2] * _J(p.centre_world - poses[p.j, :2]) + p.shift_world)
@@ -421,14 +451,15 @@ def fuse(poses: np.ndarray, pairs: list[PairMeasurement], cfg: RefineConfig = Re
             r = r - kappa * dd - delta * _J(dd)
             e = float(np.linalg.norm(L @ r))
             if p.yaw is not None:
-                e = max(e, abs(c[ci, 2] - c[cj, 2] + p.yaw) * Ly[k])
+                e = max(e, abs(c[ci, 2] - c[cj, 2] + p.yaw - beta * _wrap(poses[p.i, 2] - poses[p.j, 2])) * Ly[k])
             robust[k] = 1.0 if e <= cfg.huber else cfg.huber / e
     corr = np.zeros((N, 3))
     corr[idx] = x[: 3 * n].reshape(n, 3)
     inliers = int(np.sum(robust >= 0.999))
     info = {"pairs": len(pairs), "used": len(P), "inliers": inliers}
     if n_cal:
-        info["calibration_residual"] = {"scale": float(x[3 * n]), "mount_yaw_deg": float(np.degrees(x[3 * n + 1]))}
+        info["calibration_residual"] = {"scale": float(x[3 * n]), "mount_yaw_deg": float(np.degrees(x[3 * n + 1])),
+                                        "turn_scale": float(x[3 * n + 2])}
     return corr, info
 
 

@@ -158,6 +158,40 @@ def _open_capture(path: Path):
     return cap
 
 
+def count_packets(path: str | os.PathLike) -> int:
+    """Video packets present in the file (one per frame), by demuxing without decoding.
+
+    Stops at the first unreadable packet, so a file cut short counts only what it holds.
+    Much cheaper than decoding (a 40 s 720p clip: ~0.1 s).
+    """
+    import av
+
+    n = 0
+    try:
+        with av.open(str(path)) as c:
+            st = c.streams.video[0]
+            for pkt in c.demux(st):
+                if pkt.size:
+                    n += 1
+    except (av.FFmpegError, IndexError):
+        pass
+    return n
+
+
+def count_decodable(path: str | os.PathLike, expected: int = 0, quiet: bool = True) -> int:
+    """Number of frames that decode, cheaply: the packets in the file, confirmed by
+    decoding the last one (a seek); only when that fails is every frame decoded."""
+    n = count_packets(path)
+    if n > 0:
+        try:
+            with VideoReader(path, frame_count=n) as v:
+                v.read(n - 1)
+            return n
+        except (InputError, IndexError):
+            pass
+    return count_frames(path, expected, quiet)
+
+
 def count_frames(path: str | os.PathLike, expected: int = 0, quiet: bool = True) -> int:
     """Number of frames that decode (``grab()`` until the end); ``expected`` only sizes
     the progress bar."""

@@ -77,9 +77,40 @@ def run_clip(root: Path, cid: str, force: bool, redo_elements: bool = False) -> 
         elements.run_stage(clip, force=True)
     if r.status == "accepted" and clip.exists("elements"):
         out["pred_est"] = load_annotation(clip.path("elements"))
+        out["pred_est_aligned"], out["estimated"]["pose_error"] = aligned(clip, tclip, out["pred_est"])
         rep = {k: clip.load_json(f"reports/{k}.json").get("seconds") for k in ("pixelmap", "elements")}
         out["estimated"].update({"pixelmap_s": rep["pixelmap"], "elements_s": rep["elements"]})
     return out
+
+
+def aligned(clip, tclip, ann):
+    """Diagnostic: the estimated-pose elements moved by the rigid 2-D transform that best
+    fits the estimated trajectory onto the true one (what one drag of the whole map by a
+    reviewer would fix), and the trajectory's position error before / after it."""
+    import numpy as np
+    import shapely
+
+    from bddmap.annotation import Annotation, Element
+
+    est = clip.load_json("trajectory")["frames"]
+    tru = tclip.load_json("trajectory")["frames"]
+    A = np.c_[est["x"], est["y"]]
+    B = np.c_[tru["x"], tru["y"]]
+    ca, cb = A.mean(axis=0), B.mean(axis=0)
+    U, _, Vt = np.linalg.svd((A - ca).T @ (B - cb))
+    R = (U @ Vt).T
+    if np.linalg.det(R) < 0:
+        Vt[-1] *= -1
+        R = (U @ Vt).T
+    t = cb - R @ ca
+    err0 = np.hypot(*(A - B).T)
+    err1 = np.hypot(*((A @ R.T + t) - B).T)
+    f = lambda xy: xy @ R.T + t  # noqa: E731
+    els = tuple(Element(e.id, e.cls, shapely.transform(e.geometry, f), e.attributes, e.confidence) for e in ann.elements)
+    return Annotation(ann.clip_id, ann.geo_origin, els, ann.source), {
+        "median_m": round(float(np.median(err0)), 3), "max_m": round(float(err0.max()), 3),
+        "median_after_rigid_fit_m": round(float(np.median(err1)), 3),
+        "rotation_deg": round(float(np.degrees(np.arctan2(R[1, 0], R[0, 0]))), 3)}
 
 
 def fmt_table(name: str, res: dict) -> str:
@@ -137,6 +168,8 @@ def main() -> int:
                                                   distance=dist)
         est = [(r["pred_est"].elements, r["truth"].elements) for r in runs if "pred_est" in r]
         results["estimated"][dist] = chamfer_ap_scenes(est, distance=dist) if est else None
+        est_al = [(r["pred_est_aligned"].elements, r["truth"].elements) for r in runs if "pred_est" in r]
+        results.setdefault("estimated_rigidly_aligned", {})[dist] = chamfer_ap_scenes(est_al, distance=dist) if est_al else None
     for r in runs:
         results["clips"].append({
             "scenario": r["scenario"], "seed": r["seed"], "clip_id": r["clip_id"],
@@ -144,7 +177,9 @@ def main() -> int:
                      "ap": chamfer_ap(r["pred_true"].elements, r["truth"].elements)["map"],
                      "counts": r["true"]["report"].get("counts")},
             "estimated": {**r["estimated"],
-                          "ap": chamfer_ap(r["pred_est"].elements, r["truth"].elements)["map"] if "pred_est" in r else None},
+                          "ap": chamfer_ap(r["pred_est"].elements, r["truth"].elements)["map"] if "pred_est" in r else None,
+                          "ap_rigidly_aligned": (chamfer_ap(r["pred_est_aligned"].elements, r["truth"].elements)["map"]
+                                                 if "pred_est" in r else None)},
         })
     print()
     print(f"{len(runs)} clips of {args.duration:g} s at {args.size}; work folder {work}")
@@ -155,6 +190,12 @@ def main() -> int:
         print(f"ESTIMATED poses: {n_est} of {len(runs)} clips accepted by build-pixelmap")
         print(fmt_table("ESTIMATED poses", results["estimated"]["polyline"]))
         print(fmt_table("ESTIMATED poses", results["estimated"]["points"]))
+        errs = [r["estimated"]["pose_error"] for r in runs if "pred_est" in r]
+        print("  estimated trajectory vs truth: median position error per clip "
+              + ", ".join(f"{e['median_m']:.1f}" for e in errs) + " m; after a rigid fit "
+              + ", ".join(f"{e['median_after_rigid_fit_m']:.1f}" for e in errs) + " m")
+        print(fmt_table("ESTIMATED poses, map rigidly aligned to the truth (diagnostic)",
+                        results["estimated_rigidly_aligned"]["polyline"]))
     else:
         print("ESTIMATED poses: no clip accepted by build-pixelmap")
     pm = [c["true"]["pixelmap_s"] for c in results["clips"] if c["true"]["pixelmap_s"]]

@@ -13,7 +13,9 @@ per clip and as means:
   (2) marking alignment (bddmap.quality.marking_alignment) after removing the best
       global rigid offset: the estimated trajectory is aligned to the true one
       (2-D Umeyama / Procrustes on positions, no scale) and the truth map carried
-      into the estimated map frame, so only relative inconsistency remains;
+      into the estimated map frame, so only relative inconsistency remains
+      (``--true-calibration``: both maps with the true camera, so the calibration's
+      error does not mask the poses');
   (3) the pixel-map stage's seconds without / with refinement.
 
     .venv/bin/python scripts/bench_refine.py [--workdir DIR] [--seeds 1 2 3 4] [--duration 20] [--size 640x360]
@@ -94,15 +96,38 @@ def copy_clip(src: Path, dst: Path) -> ClipDir:
     return ClipDir(dst)
 
 
-def bench_clip(root: Path, cid: str) -> dict:
+def use_true_calibration(clip: ClipDir, root: Path, cid: str) -> int:
+    """Replace the clip's calibration.json by the synthetic truth camera; returns the true hood rows."""
+    from bddmap.calibration import Calibration
+
+    C = json.loads((root / "truth" / cid / "camera.json").read_text())
+    cal = Calibration(
+        width=int(C["width"]), height_px=int(C["height"]), focal=float(C["focal"]), yaw=float(C["yaw"]),
+        pitch=float(C["pitch"]), roll=float(C["roll"]), camera_height=float(C["camera_height"]),
+        spread={"yaw_deg": 0.0, "pitch_deg": 0.0, "n_key_frames": 0, "n_inliers": 0},
+        residuals={"parallel_deg_median": 0.0, "axis_deg_median": 0.0},
+        method={"name": "lane_bev_parallel", "lanes": "builtin", "height_source": "user", "focal_source": "user",
+                "description": "synthetic truth (scripts/bench_refine.py --true-calibration)"},
+    )
+    clip.save_json("calibration", cal.to_json(cid))
+    return int(C["hood_rows"])
+
+
+def bench_clip(root: Path, cid: str, true_calibration: bool = False) -> dict:
     video = root / "videos" / f"{cid}.mov"
     base_dir = root / "clips" / cid
     res = process_clip(video, clip_dir=base_dir, config=PipelineConfig())
     if res.status != "accepted":
         return {"clip": cid, "rejected": res.reason}
     base = ClipDir(base_dir)
-    ref = copy_clip(base_dir, root / "clips_refine" / cid)
-    run_stage(ref, PixelmapConfig(refine=True), force=True)
+    cfg = PixelmapConfig()
+    if true_calibration:  # the GPS trajectory with the true camera: only pose errors remain
+        base = copy_clip(base_dir, root / "clips_truecal" / cid)
+        cfg = replace(cfg, hood_rows=use_true_calibration(base, root, cid) + 4)
+        run_stage(base, cfg, force=True)
+        base_dir = base.root
+    ref = copy_clip(base_dir, root / ("clips_truecal_refine" if true_calibration else "clips_refine") / cid)
+    run_stage(ref, replace(cfg, refine=True), force=True)
     true = truth_poses(root, cid)
     est0 = load_trajectory(base).poses
     rp = ref.load_json("pixelmap_meta")["refined_poses"]
@@ -136,24 +161,27 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--size", default="640x360")
     ap.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    ap.add_argument("--true-calibration", action="store_true",
+                    help="build both maps with the true camera (isolates the pose errors from the calibration's)")
     args = ap.parse_args()
     for setting in args.settings:
         root = args.workdir / setting
         rows = []
+        setting_label = setting + (", true calibration" if args.true_calibration else "")
         for seed in args.seeds:
             synth = root / f"seed{seed}"
             if not (synth / "videos").is_dir():
                 subprocess.run([sys.executable, "-m", "bddmap", "synth", str(synth), "--seed", str(seed), "--duration",
                                 str(args.duration), "--size", args.size, "--quiet", *SETTINGS[setting]], check=True)
             cid = next((synth / "videos").glob("*.mov")).stem
-            r = bench_clip(synth, cid)
+            r = bench_clip(synth, cid, args.true_calibration)
             if "rejected" in r:
-                print(f"[{setting}] seed {seed} {cid}: rejected ({r['rejected']})")
+                print(f"[{setting_label}] seed {seed} {cid}: rejected ({r['rejected']})")
                 continue
             rows.append(r)
             g, f = r["gps"], r["refine"]
             rep = r["report"]
-            print(f"[{setting}] seed {seed} {cid}: pairs {rep['used']} (inliers {rep['inliers']}), "
+            print(f"[{setting_label}] seed {seed} {cid}: pairs {rep['used']} (inliers {rep['inliers']}), "
                   f"correction rms {rep['correction_m']['rms']:.2f} m")
             print(f"    RPE 1 s  {g['rpe1'][0]:.3f} m {g['rpe1'][1]:.3f} deg -> {f['rpe1'][0]:.3f} m {f['rpe1'][1]:.3f} deg"
                   f" | RPE 3 s  {g['rpe3'][0]:.3f} m {g['rpe3'][1]:.3f} deg -> {f['rpe3'][0]:.3f} m {f['rpe3'][1]:.3f} deg")
@@ -166,7 +194,7 @@ def main() -> int:
                 v = [x for x in v if x is not None]
                 return float(np.mean(v)) if v else float("nan")
 
-            print(f"[{setting}] MEAN over {len(rows)} clips:")
+            print(f"[{setting_label}] MEAN over {len(rows)} clips:")
             for k, lab in (("rpe1", "RPE 1 s"), ("rpe3", "RPE 3 s")):
                 print(f"    {lab}: {mean('gps', k, 0):.3f} m {mean('gps', k, 1):.3f} deg -> "
                       f"{mean('refine', k, 0):.3f} m {mean('refine', k, 1):.3f} deg")

@@ -167,13 +167,22 @@ def test_nemo_and_ablation_plumbing(tmp_path, capsys):
 
 
 def test_bad_predictions_file_is_one_error(tmp_path, capsys):
-    ds, pred = make_dataset(tmp_path, n_scenes=1)
-    good = dict(np.load(pred / "scene0.npz"))
-    np.savez(pred / "scene0.npz", **{k: v for k, v in good.items() if k != "mask"})
+    ds, pred = make_dataset(tmp_path, n_scenes=2)
+    good = dict(np.load(pred / "scene1.npz"))
+    np.savez(pred / "scene1.npz", **{k: v for k, v in good.items() if k != "mask"})
     rc = main(["benchmark", str(ds), "--predictions", str(pred), "--noise", "0", "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 1 and len(err) == 1
-    assert "scene0.npz" in err[0] and "missing arrays mask" in err[0]
+    assert "scene1.npz" in err[0] and "missing arrays mask" in err[0]
+    assert not (ds / "benchmark" / "results.json").exists()  # checked before any scene is fused
+
+
+def test_ground_truth_of_another_origin_is_refused(tmp_path, capsys):
+    ds, pred = make_dataset(tmp_path, n_scenes=1)
+    ann = Annotation("scene0", GeoOrigin(38.0, -122.0), _road("x"), source="review")
+    save_annotation(ds / "clips" / "scene0" / "annotation.json", ann)
+    rc = main(["benchmark", str(ds), "--predictions", str(pred), "--noise", "0", "--quiet"])
+    assert rc == 1 and "geo_origin" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("change, message", [
@@ -289,3 +298,14 @@ def test_frontend_checkpoint_predictions_are_cached(tmp_path, monkeypatch):
     assert main(argv) == 0 and calls == ["scene0", "scene1"]  # cached: not predicted again
     ck.write_bytes(b"other weights")
     assert main(argv) == 0 and calls == ["scene0", "scene1", "scene0", "scene1"]  # new checkpoint: redone
+
+
+def test_ground_truth_beside_the_predictions_wins(tmp_path):
+    ds, pred = make_dataset(tmp_path, n_scenes=1)
+    only_lines = Annotation("scene0", ORIGIN, _road("x")[:3], source="review")  # no crossing
+    save_annotation(pred / "scene0.annotation.json", only_lines)
+    res = run_benchmark(BenchmarkConfig(ds, methods=("overwrite",), noise=(0.0,), predictions=pred,
+                                        out=tmp_path / "o", quiet=True, figures=0))
+    assert res["per_scene"]["scene0"]["annotation"].endswith("preds/scene0.annotation.json")
+    ped = res["results"]["scene"]["0"]["overwrite"]["classes"]["ped_crossing"]
+    assert ped["intersection"] == 0 and ped["union"] > 0  # predicted crossings are now false positives

@@ -20,13 +20,16 @@ def add_arguments(p) -> None:
     p.add_argument("--max-range", type=positive_float, default=22.0, metavar="M", help="use the ground up to this far ahead (default 22 m)")
     p.add_argument("--focal", type=positive_float, metavar="PX", help="focal length in pixels (default 700 x width / 1280)")
     p.add_argument("--lanes", type=Path, metavar="FILE", help="lane lines per frame from another detector (data_spec/lanes.md)")
+    p.add_argument("--refine", action="store_true",
+                   help="refine the poses by registering frames against each other (bddmap/refine.py, data_spec/refine.md; off by default)")
     add_force(p)
     add_quiet(p)
 
 
 def run(args) -> int:
     cfg = PipelineConfig(lanes_path=args.lanes)
-    cfg = replace(cfg, pixelmap=replace(cfg.pixelmap, resolution=args.resolution, max_range=args.max_range),
+    cfg = replace(cfg, pixelmap=replace(cfg.pixelmap, resolution=args.resolution, max_range=args.max_range,
+                                                     refine=args.refine),
                   calibration=replace(cfg.calibration, focal=args.focal))
     res = process_clip(args.video, info=args.info, clip_dir=args.out, config=cfg, force=args.force, quiet=args.quiet)
     if res.status != "accepted":

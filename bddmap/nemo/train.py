@@ -300,7 +300,7 @@ def load_fusion(path, expected: NemoConfig | None = None) -> tuple[NeMO, dict]:
     return model, meta
 
 
-def _fusion_eval(model: NeMO, loader, grid, ds: ClipDataset) -> tuple[float, dict]:
+def _fusion_eval(model: NeMO, loader, grid) -> tuple[float, dict]:
     model.eval()
     tot, n = 0.0, 0
     inter, union = np.zeros(3), np.zeros(3)
@@ -399,7 +399,7 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
                 break
         bar.close()
         train_loss = tot / max(n, 1)
-        val_loss, val_iou = _fusion_eval(model, val_loader, grid, val_ds) if val_loader is not None else (None, None)
+        val_loss, val_iou = _fusion_eval(model, val_loader, grid) if val_loader is not None else (None, None)
         history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "val_miou": val_iou})
         score = val_loss if val_loss is not None else train_loss
         if score < best:

@@ -1,0 +1,190 @@
+"""The elements stage (bddmap.elements*) on real clip folders: synthetic truth, a road of
+known markings, a road without markings."""
+
+import json
+
+import numpy as np
+import pytest
+from shapely.geometry import LineString
+
+from bddmap import elements, pixelmap
+from bddmap.annotation import load_annotation
+from bddmap.clipdir import ClipDir
+from bddmap.elements import ElementsConfig
+from bddmap.elements_detect import EvidenceGrid, FrameEvidence
+from bddmap.elements_eval import evaluate_clip, seen_area, truth_clip_folder, truth_in_area
+from bddmap.elements_vector import link_pieces, smooth_polyline
+from bddmap.errors import BddmapError
+from bddmap.schemas import validate
+
+from conftest import write_road_video, write_straight_info
+
+SYNTH = {"duration": 4.0, "scenario": "straight", "seed": 1}
+
+
+@pytest.fixture(scope="module")
+def truth_clip(synth_clip, tmp_path_factory):
+    """A clip folder with the true trajectory and camera of a small synthetic clip, its
+    pixel map and its elements."""
+    r = synth_clip(**SYNTH)
+    clip = truth_clip_folder(r.video.parent.parent, r.clip_id, tmp_path_factory.mktemp("el") / r.clip_id)
+    pixelmap.run_stage(clip)
+    res = elements.run_stage(clip)
+    return r, clip, res
+
+
+def test_truth_folder_is_valid(truth_clip):
+    r, clip, _ = truth_clip
+    for name in ("trajectory", "calibration"):
+        validate(name, clip.load_json(name), clip.path(name))
+    cal = clip.load_json("calibration")
+    cam = json.loads(r.camera.read_text())
+    assert np.allclose(cal["camera_from_ego"], cam["camera_from_ego"], atol=1e-6)
+    traj = clip.load_json("trajectory")
+    poses = json.loads(r.poses.read_text())["frames"]
+    assert traj["frame_count"] == len(poses)
+    assert traj["frames"]["x"][-1] == pytest.approx(poses[-1]["x"], abs=1e-3)
+
+
+def test_true_poses_find_dividers_and_boundaries(truth_clip):
+    r, clip, res = truth_clip
+    assert not res.skipped
+    ann = load_annotation(clip.path("elements"))  # validates against the annotation schema
+    assert ann.source == "elements" and ann.clip_id == r.clip_id
+    assert ann.geo_origin == load_annotation(r.map).geo_origin
+    ap = evaluate_clip(clip, r.map)
+    assert ap["ap"]["divider"]["1"] >= 0.7, ap
+    assert ap["ap"]["boundary"]["1.5"] >= 0.5, ap
+    for e in ann.elements:
+        assert 0.0 < e.confidence < 1.0
+        if e.cls == "divider":
+            assert e.attributes["style"] in ("solid", "dashed", "double")
+            assert e.attributes["color"] in ("white", "yellow")
+            seg = np.hypot(*np.diff(np.asarray(e.geometry.coords), axis=0).T)
+            assert seg.max() <= 1.6  # vertices every ~1.5 m
+    produced = clip.load_json("elements")["produced_by"]
+    assert produced["stage"] == "elements" and set(produced["inputs"]) >= {"video", "trajectory", "calibration"}
+    rep = clip.load_json("reports/elements.json")
+    assert rep["counts"]["divider"] == len(ann.of_class("divider")) and rep["seconds"] > 0
+
+
+def test_true_map_colour_of_the_centre_line(truth_clip):
+    r, clip, _ = truth_clip
+    truth = truth_in_area(load_annotation(r.map), seen_area(clip))
+    ann = load_annotation(clip.path("elements"))
+    for t in truth.of_class("divider"):
+        near = min(ann.of_class("divider"), key=lambda e: e.geometry.distance(t.geometry.interpolate(0.5, normalized=True)))
+        assert near.attributes["color"] == t.attributes["color"], (t.attributes, near.attributes)
+
+
+def test_rerun_skips_when_up_to_date(truth_clip):
+    _, clip, _ = truth_clip
+    before = clip.path("elements").read_bytes()
+    again = elements.run_stage(clip)
+    assert again.skipped and clip.path("elements").read_bytes() == before
+    assert len(again.annotation.elements) == len(load_annotation(clip.path("elements")).elements)
+    other = elements.run_stage(clip, ElementsConfig(frame_step=4))  # another config: redone
+    assert not other.skipped
+    assert elements.run_stage(clip, ElementsConfig(frame_step=4)).skipped
+    assert not elements.run_stage(clip, ElementsConfig(frame_step=4), force=True).skipped
+
+
+def test_config_refuses_unknown_keys():
+    assert ElementsConfig.from_json({"frame_step": 2}).frame_step == 2
+    with pytest.raises(BddmapError, match="unknown key"):
+        ElementsConfig.from_json({"frame_stpe": 2})
+
+
+# --------------------------------------------------------------------------- a road of known markings
+def _known_clip(tmp_path, lines, n_frames=75, speed=10.0, size=(640, 360)):
+    """Clip folder of ``conftest.write_road_video``: the car drives due east at ``speed``
+    along world y = 0 with an exactly known camera; lines at world y (ego y at start)."""
+    from bddmap.calibration import Calibration
+    from bddmap.geometry import GeoOrigin
+    from bddmap.ingest import ingest
+    from bddmap.trajectory import Trajectory
+
+    video = write_road_video(tmp_path / "road.mov", n_frames=n_frames, size=size, lines=lines, speed=speed)
+    info = write_straight_info(tmp_path / "road.json", n_frames / 30.0, speed=speed)
+    clip = ingest(video, info=info, clip_dir=tmp_path / "clip").clip
+    m = clip.load_json("clip")
+    n = int(m["frame_count"])
+    t = np.arange(n) / 30.0
+    traj = Trajectory(fps=30.0, start_ms=float(m["start_ms"]), origin=GeoOrigin(40.0, -74.0, 0.0), t=t, x=speed * t,
+                      y=np.zeros(n), yaw=np.zeros(n), speed=np.full(n, speed), moving=np.ones(n, bool),
+                      report={"n_fixes": 0, "n_valid": 0, "n_used": 0, "max_gap_s": None, "median_accuracy_m": None,
+                              "max_implied_speed_mps": None, "speed_agreement_mps": None, "distance_travelled_m": None})
+    tj = traj.to_json(m["clip_id"])
+    validate("trajectory", tj)
+    clip.save_json("trajectory", tj)
+    W, H = size
+    cal = Calibration(width=W, height_px=H, focal=700.0 * W / 1280.0, yaw=0.0, pitch=0.0, roll=0.0, camera_height=1.4,
+                      spread={"yaw_deg": 0.0, "pitch_deg": 0.0, "n_key_frames": 0, "n_inliers": 0},
+                      residuals={"parallel_deg_median": 0.0, "axis_deg_median": 0.0},
+                      method={"name": "lane_bev_parallel", "lanes": "builtin", "height_source": "user", "focal_source": "user"})
+    cj = cal.to_json(m["clip_id"])
+    validate("calibration", cj)
+    clip.save_json("calibration", cj)
+    return clip
+
+
+def test_known_markings_position_and_style(tmp_path):
+    clip = _known_clip(tmp_path, lines=[(1.8, "dashed"), (-1.8, "dashed"), (5.4, "solid"), (-5.4, "solid")])
+    res = elements.run_stage(clip)  # no pixelmap.json: the hood is estimated (none here)
+    div = res.annotation.of_class("divider")
+    found = {}
+    for e in div:
+        xy = np.asarray(e.geometry.coords)
+        y = float(np.median(xy[:, 1]))
+        assert np.abs(xy[:, 1] - y).max() < 0.4  # straight along x (ends at the edge of the view bend a little)
+        found[round(y / 1.8) * 1.8] = (y, e)
+    assert sorted(found) == pytest.approx([-5.4, -1.8, 1.8, 5.4])
+    for y0, (y, e) in found.items():
+        assert y == pytest.approx(y0, abs=0.1)
+        assert e.attributes["style"] == ("solid" if abs(y0) > 3 else "dashed")
+        assert e.attributes["color"] == "white"
+        assert e.geometry.length > 15.0  # dashes 9 m apart are one line
+    assert not res.annotation.of_class("boundary")  # the asphalt reaches 40 m to each side
+
+
+def test_no_markings_gives_an_empty_valid_file(tmp_path):
+    clip = _known_clip(tmp_path, lines=[], n_frames=45)
+    res = elements.run_stage(clip)
+    ann = load_annotation(clip.path("elements"))
+    assert ann.elements == () and res.report["counts"] == {"divider": 0, "ped_crossing": 0, "boundary": 0}
+
+
+# --------------------------------------------------------------------------- pieces
+def test_dashes_link_into_one_line_on_a_curve():
+    R = 60.0
+    dashes = []
+    for s0 in np.arange(0.0, 60.0, 12.0):
+        a = np.linspace(s0, s0 + 3.0, 7) / R
+        dashes.append(np.c_[R * np.sin(a), R - R * np.cos(a)])
+    dashes.append(np.array([[0.0, 3.5], [3.0, 3.5]]))  # a neighbour line's dash: not linked
+    chains = link_pieces(dashes, ElementsConfig())
+    lengths = sorted(len(c) for c in chains)
+    assert lengths == [1, 5]
+    main = max(chains, key=len)
+    assert [p for p, _ in main] in ([0, 1, 2, 3, 4], [4, 3, 2, 1, 0])
+
+
+def test_smooth_polyline_keeps_ends_and_spacing():
+    x = np.linspace(0, 30, 61)
+    p = np.c_[x, 0.05 * np.sin(3 * x)]
+    q = smooth_polyline(p, 1.0, 1.5)
+    assert np.allclose(q[0], p[0], atol=0.05) and np.allclose(q[-1], p[-1], atol=0.05)
+    assert np.abs(q[1:-1, 1]).max() < 0.03  # the wiggle is smoothed away (the ends stay put)
+    assert np.allclose(np.hypot(*np.diff(q, axis=0).T), LineString(q).length / (len(q) - 1), rtol=0.05)
+
+
+def test_evidence_grid_memory_follows_the_area():
+    g = EvidenceGrid(0.1, tile=64)
+    ones = np.ones((10, 10), bool)
+    f32 = np.zeros((10, 10), np.float32)
+    for r0, c0 in ((0, 0), (5000, 5000)):  # two far-apart patches
+        g.add(FrameEvidence(r0, c0, ones, ones, ~ones, f32 + 80, f32, f32 + 90))
+    assert len(g.tiles) == 2  # not the 5000 x 5000 cell box between them
+    g.add(FrameEvidence(0, 0, ones, ~ones, ~ones, f32 + 100, f32, f32))
+    d = g.dense()
+    assert d["visits"][0, 0] == 2 and d["paint"][0, 0] == 128 and d["bg"][0, 0] == 90

@@ -1,0 +1,112 @@
+"""bddmap train: the frontend learns, the fusion runs end to end, checkpoints refuse the wrong stage/config."""
+
+import numpy as np
+import pytest
+import torch
+
+from bddmap.cli import main
+from bddmap.errors import InputError
+from bddmap.nemo import ablation, load_checkpoint, preset
+from bddmap.nemo.data import plane_cells
+from bddmap.nemo.frontend import FrontendConfig, IpmFrontend, frontend_preset, load_frontend, save_frontend
+from bddmap.nemo.predictions import predict_dataset
+from bddmap.nemo.train import load_fusion, train_frontend, train_fusion
+
+from conftest import copy_dataset
+
+torch.set_num_threads(1)  # the machine is shared: one thread avoids OpenMP spin-waits under load
+#: a coarse grid (30 m at 0.625 m) so that the fusion runs in seconds
+TINY = FrontendConfig(preset="tiny", rows=48, cols=48, resolution=0.625, supersample=4)
+
+
+@pytest.fixture(scope="module")
+def ds(nemo_dataset, tmp_path_factory):
+    return copy_dataset(nemo_dataset, tmp_path_factory.mktemp("train") / "ds")
+
+
+@pytest.fixture(scope="module")
+def tiny_frontend(ds):
+    """A frontend on the tiny grid trained for a few epochs (the fusion tests' frozen frontend)."""
+    res = train_frontend(ds, ds / "ck" / "tiny_frontend.pt", cfg=TINY, epochs=6, seed=1, quiet=True)
+    return res
+
+
+def test_frontend_training_lowers_the_loss(tiny_frontend):
+    h = [e["train_loss"] for e in tiny_frontend.history]
+    assert len(h) == 6 and h[-1] < 0.8 * h[0], h
+    assert tiny_frontend.val_loss is not None and set(tiny_frontend.val_miou) == {"divider", "ped_crossing", "boundary", "all"}
+    net, meta = load_frontend(tiny_frontend.checkpoint, expected=TINY)
+    assert meta["stage"] == "frontend" and meta["epoch"] == tiny_frontend.best_epoch
+    assert not net.training and 50_000 < sum(p.numel() for p in net.parameters()) < 200_000
+
+
+def test_frontend_is_deterministic_with_a_seed(ds, tmp_path):
+    runs = [train_frontend(ds, tmp_path / f"{k}.pt", cfg=TINY, epochs=1, seed=7, quiet=True, batch_size=4) for k in "ab"]
+    a, b = (load_frontend(r.checkpoint)[0].state_dict() for r in runs)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert runs[0].train_loss == runs[1].train_loss
+
+
+def test_cli_frontend_stage(ds, tmp_path, capsys):
+    out = tmp_path / "front.pt"
+    assert main(["train", str(ds), "--stage", "frontend", "--epochs", "1", "--out", str(out), "--quiet", "--seed", "3"]) == 0
+    line = capsys.readouterr().out.strip()
+    assert "\n" not in line and "frontend ipm_cnn (cpu, 100x100 @ 0.3 m" in line and "val mIoU" in line and str(out) in line
+    net, meta = load_frontend(out, expected=frontend_preset("cpu"))
+    assert meta["train_frames"] == 13 and meta["seed"] == 3
+
+
+def test_cli_fusion_stage_end_to_end(ds, tiny_frontend, tmp_path, capsys):
+    out = tmp_path / "fusion.pt"
+    argv = ["train", str(ds), "--stage", "fusion", "--frontend", str(tiny_frontend.checkpoint), "--epochs", "1",
+            "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    line = capsys.readouterr().out.strip()
+    assert line.startswith("fusion NeMO (cpu") and "plane 61x61" in line and "3 steps" in line and "val mIoU" in line
+    model, meta = load_fusion(out, expected=preset("cpu"))
+    assert meta["stage"] == "fusion" and meta["plane"] == plane_cells(TINY.grid) == 61
+    assert meta["bev_grid"] == {"rows": 48, "cols": 48, "resolution": 0.625, "x_min": 0.0}
+    assert meta["frontend"]["kind"] == "checkpoint" and meta["train_clips"] == 3
+    # the frontend's outputs were cached once per scene and are reused
+    caches = sorted(ds.glob("cache/*/bev_*.npy"))
+    assert len(caches) == 2
+    mtimes = [c.stat().st_mtime_ns for c in caches]
+    res = train_fusion(ds, tiny_frontend.checkpoint, tmp_path / "again.pt", max_steps=1, quiet=True)
+    assert [c.stat().st_mtime_ns for c in caches] == mtimes and res.steps == 1
+
+
+def test_fusion_ablation_and_external_frontend(ds, tiny_frontend, tmp_path):
+    net, _ = load_frontend(tiny_frontend.checkpoint)
+    pred = tmp_path / "pred"
+    predict_dataset(net, ds, pred, split="all")
+    res = train_fusion(ds, pred, tmp_path / "m2m.pt", ablation="many_to_many", max_steps=2, quiet=True, seed=2)
+    assert res.steps == 2 and np.isfinite(res.train_loss) and np.isfinite(res.val_loss)
+    model, meta = load_fusion(res.checkpoint, expected=ablation(preset("cpu"), "many_to_many"))
+    assert meta["frontend"]["kind"] == "predictions" and meta["ablation"] == "many_to_many"
+
+
+def test_wrong_stage_or_config_fails_cleanly(ds, tiny_frontend, tmp_path, capsys):
+    fusion = train_fusion(ds, tiny_frontend.checkpoint, tmp_path / "f.pt", max_steps=1, quiet=True).checkpoint
+    with pytest.raises(InputError, match="NeMO fusion checkpoint .*not a frontend checkpoint"):
+        load_frontend(fusion)
+    with pytest.raises(InputError, match="frontend checkpoint .*not a NeMO fusion checkpoint"):
+        load_fusion(tiny_frontend.checkpoint)
+    with pytest.raises(InputError, match="another config .*use_lsa"):
+        load_fusion(fusion, expected=ablation(preset("cpu"), "no_lsa"))
+    with pytest.raises(InputError, match="another config .*rows"):
+        load_frontend(tiny_frontend.checkpoint, expected=frontend_preset("cpu"))
+    with pytest.raises(InputError, match="not a NeMO checkpoint"):
+        load_checkpoint(tiny_frontend.checkpoint)
+    # through the CLI: one line on stderr, exit 1
+    for extra in (["--frontend", str(fusion)], ["--frontend", str(tmp_path / "missing.pt")]):
+        rc = main(["train", str(ds), "--stage", "fusion", "--epochs", "1", "--quiet", "--out", str(tmp_path / "x.pt"), *extra])
+        err = capsys.readouterr().err.strip()
+        assert rc == 1 and "\n" not in err and err.startswith("bddmap train: error:")
+    # a damaged frontend checkpoint
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(tiny_frontend.checkpoint.read_bytes()[:300])
+    with pytest.raises(InputError, match="not a readable frontend checkpoint"):
+        load_frontend(bad)
+    net = IpmFrontend(TINY)
+    save_frontend(tmp_path / "t.pt", net, {"x": 1})
+    assert load_frontend(tmp_path / "t.pt")[1] == {"x": 1}
