@@ -20,7 +20,8 @@ documented in ``data_spec/elements.md``:
 
 The stage reads ``trajectory.json`` and ``calibration.json`` (estimated in
 production; see ``bddmap.elements_eval.truth_clip_folder`` for true ones) and
-``pixelmap.json`` when present (for the hood rows), writes ``elements.json`` with a
+``pixelmap.json`` when present (its hood rows, and its ``refined_poses`` when the map
+was built with ``--refine``: the elements then lie on ``pixelmap.png``), writes ``elements.json`` with a
 provenance record and ``reports/elements.json``, and skips when up to date.
 """
 
@@ -72,6 +73,7 @@ class ElementsConfig:
     extend_solid: float = 4.0  # m: a line ending this close to the edge of the seen area goes on to it ...
     extend_dashed: float = 10.0  # ... a dashed one (the next dash may lie beyond the edge)
     # ---- boundaries
+    road_resolution: float = 0.2  # m per cell of the road-surface rasters (a multiple of acc_resolution)
     road_chroma: float = 14.0  # road surface is grey: chroma below this
     road_open: float = 1.0  # m: radius of the opening that smooths the road surface (cuts thin leaks)
     shoulder_max: float = 1.2  # m: road beyond the outermost solid line reaches at most this far
@@ -132,41 +134,94 @@ def _used_frames(poses: np.ndarray, frame_step: int, min_move: float) -> list[in
     return out
 
 
+class EvidencePass:
+    """Votes the evidence of frames into an :class:`EvidenceGrid`, one ``(index, frame)`` at a
+    time, so the frames can come from another stage's decoding (the pixel-map pass:
+    ``pixelmap.run_stage(frame_consumer=...)``) instead of a second decode of the video.
+
+    ``used``: the frame indices to use (others are ignored); None = every frame given.
+    """
+
+    def __init__(self, poses: np.ndarray, K, cam_from_ego, hood_rows: int, cfg: ElementsConfig = ElementsConfig(),
+                 used=None):
+        self.poses, self.K, self.cam_from_ego, self.hood_rows, self.cfg = poses, K, cam_from_ego, int(hood_rows), cfg
+        self.used = None if used is None else set(int(i) for i in used)
+        self.grid = EvidenceGrid(cfg.acc_resolution)
+        self.fp = None
+        self.frames_seen = 0
+        self.seconds = 0.0
+
+    def __call__(self, index: int, frame: np.ndarray) -> bool:
+        """Add one frame; returns whether it was used."""
+        from .pixelmap import PixelmapConfig, ipm_footprint
+
+        if self.used is not None and index not in self.used:
+            return False
+        t = time.perf_counter()
+        cfg = self.cfg
+        if self.fp is None:
+            pcfg = PixelmapConfig(resolution=cfg.det_resolution, max_range=cfg.max_range, max_lateral=cfg.max_lateral,
+                                  min_range=cfg.min_range, horizon_margin_deg=cfg.horizon_margin_deg)
+            try:
+                self.fp = ipm_footprint(self.K, self.cam_from_ego, frame.shape[1], frame.shape[0], self.hood_rows, pcfg)
+            except ValueError as e:  # a camera that sees no ground within range
+                raise BddmapError(f"elements: {e}") from None
+        ev = detect_frame(frame, self.poses[index], self.fp, cfg)
+        if ev is not None:
+            self.grid.add(ev)
+        self.frames_seen += 1
+        self.seconds += time.perf_counter() - t
+        return True
+
+
+class SharedEvidence:
+    """A frame consumer for ``pixelmap.run_stage``: it learns the poses, camera and hood rows
+    the pixel map uses (``start``), then takes the frames of the elements stage as the
+    pixel-map pass decodes them; ``elements.run_stage(evidence=...)`` then only vectorizes."""
+
+    def __init__(self, config: ElementsConfig = ElementsConfig()):
+        self.config = config.check()
+        self.evidence: EvidencePass | None = None
+
+    def start(self, poses: np.ndarray, K, cam_from_ego, hood_rows: int, frame_count: int) -> None:
+        used = _used_frames(poses[:frame_count], self.config.frame_step, self.config.min_move)
+        self.evidence = EvidencePass(np.asarray(poses), K, cam_from_ego, hood_rows, self.config, used)
+
+    def __call__(self, index: int, frame: np.ndarray) -> None:
+        if self.evidence is not None:
+            self.evidence(index, frame)
+
+
 def accumulate(frames, poses: np.ndarray, K, cam_from_ego, hood_rows: int, cfg: ElementsConfig = ElementsConfig(),
                on_frame=None) -> EvidenceGrid:
     """Vote the evidence of every ``(index, frame)`` into an :class:`EvidenceGrid`."""
-    from .pixelmap import PixelmapConfig, ipm_footprint
-
-    grid = EvidenceGrid(cfg.acc_resolution)
-    fp = None
-    pcfg = PixelmapConfig(resolution=cfg.det_resolution, max_range=cfg.max_range, max_lateral=cfg.max_lateral,
-                          min_range=cfg.min_range, horizon_margin_deg=cfg.horizon_margin_deg)
+    p = EvidencePass(poses, K, cam_from_ego, hood_rows, cfg)
     for index, frame in frames:
-        if fp is None:
-            fp = ipm_footprint(K, cam_from_ego, frame.shape[1], frame.shape[0], hood_rows, pcfg)
-        ev = detect_frame(frame, poses[index], fp, cfg)
-        if ev is not None:
-            grid.add(ev)
+        p(index, frame)
         if on_frame is not None:
             on_frame(index)
-    return grid
+    return p.grid
+
+
+def _vectorized(grid: EvidenceGrid, poses: np.ndarray, cfg: ElementsConfig, t_accumulate: float) -> ElementsResult:
+    from .elements_vector import vectorize
+
+    if grid.extent is None:
+        return ElementsResult((), grid, {"frames": 0, "seconds_accumulate": round(t_accumulate, 3), "seconds_vectorize": 0.0})
+    t1 = time.perf_counter()
+    elements, vstats = vectorize(grid, poses, cfg)
+    stats = {"frames": grid.frames, "tiles": len(grid.tiles), "accumulator_megabytes": round(grid.nbytes / 2**20, 1),
+             "seconds_accumulate": round(t_accumulate, 3), "seconds_vectorize": round(time.perf_counter() - t1, 3),
+             **vstats}
+    return ElementsResult(tuple(elements), grid, stats)
 
 
 def extract_elements(frames, poses: np.ndarray, K, cam_from_ego, hood_rows: int,
                      cfg: ElementsConfig = ElementsConfig(), on_frame=None) -> ElementsResult:
     """The whole extractor on ``(index, frame)`` pairs (indices into ``poses`` (N, 3))."""
-    from .elements_vector import vectorize
-
     t0 = time.perf_counter()
     grid = accumulate(frames, poses, K, cam_from_ego, hood_rows, cfg, on_frame)
-    t1 = time.perf_counter()
-    if grid.extent is None:
-        return ElementsResult((), grid, {"frames": 0, "seconds_accumulate": round(t1 - t0, 3), "seconds_vectorize": 0.0})
-    elements, vstats = vectorize(grid, poses, cfg)
-    t2 = time.perf_counter()
-    stats = {"frames": grid.frames, "tiles": len(grid.tiles), "accumulator_megabytes": round(grid.nbytes / 2**20, 1),
-             "seconds_accumulate": round(t1 - t0, 3), "seconds_vectorize": round(t2 - t1, 3), **vstats}
-    return ElementsResult(tuple(elements), grid, stats)
+    return _vectorized(grid, poses, cfg, time.perf_counter() - t0)
 
 
 # --------------------------------------------------------------------------- the stage
@@ -178,14 +233,18 @@ class StageResult:
     skipped: bool
 
 
-def run_stage(clip, config: ElementsConfig = ElementsConfig(), force: bool = False, quiet: bool = True) -> StageResult:
+def run_stage(clip, config: ElementsConfig = ElementsConfig(), force: bool = False, quiet: bool = True,
+              evidence: SharedEvidence | None = None) -> StageResult:
     """The elements stage of a clip folder with ``trajectory.json`` and ``calibration.json``
     (and usually ``pixelmap.json``): writes ``elements.json`` and ``reports/elements.json``.
-    Skips when up to date (same config, video, trajectory, calibration and pixel-map meta)."""
+    Skips when up to date (same config, video, trajectory, calibration and pixel-map meta).
+
+    ``evidence``: the evidence already gathered during the pixel-map pass (no second decode);
+    used when it was made with this config, these poses and these hood rows."""
     from .annotation import load_annotation
     from .calibration import load_calibration
     from .ingest import load_manifest, source_paths
-    from .pixelmap import hood_rows_for_clip
+    from .pixelmap import _prefetch, hood_rows_for_clip
     from .progress import progress
     from .trajectory import load_trajectory
     from .video import VideoReader
@@ -208,30 +267,48 @@ def run_stage(clip, config: ElementsConfig = ElementsConfig(), force: bool = Fal
     cal = load_calibration(clip)
     n = int(manifest["frame_count"])
     H = cal.height_px
+    poses = traj.poses
+    pose_source = "trajectory"
     if "pixelmap_meta" in inputs:
-        hood = int(clip.load_json("pixelmap_meta").get("hood_rows", 0))
+        meta = clip.load_json("pixelmap_meta")
+        hood = int(meta.get("hood_rows", 0))
+        rp = meta.get("refined_poses")
+        if rp and int(rp.get("frame_count", -1)) == len(poses):
+            # the pixel map was built with refined poses (build-pixelmap --refine): use them,
+            # so the pre-annotations lie on pixelmap.png
+            poses = np.array([[np.nan if v is None else v for v in rp[k]] for k in ("x", "y", "yaw")], float).T
+            pose_source = "pixelmap_refined"
     else:
         hood = hood_rows_for_clip(video, cal, n, traj.moving, margin_frac=config.hood_margin_frac)
     hood = int(min(H - 2, max(hood, 0)))
-    poses = traj.poses
     used = _used_frames(poses[:n], config.frame_step, config.min_move)
-    bar = progress(total=len(used), desc="elements", quiet=quiet, unit="frame")
+    ev = evidence.evidence if evidence is not None else None
+    shared = (ev is not None and evidence.config == config.check() and ev.hood_rows == hood
+              and ev.used == set(used) and np.array_equal(ev.poses[:n], poses[:n], equal_nan=True))
+    if shared:
+        res = _vectorized(ev.grid, poses, config, ev.seconds)
+    else:
+        bar = progress(total=len(used), desc="elements", quiet=quiet, unit="frame")
 
-    def frames():
-        with VideoReader(video, frame_count=n) as v:
-            for i in used:
-                yield i, v.read(i)
+        def frames():
+            with VideoReader(video, frame_count=n) as v:
+                for i in used:
+                    yield i, v.read(i)
 
-    res = extract_elements(frames(), poses, cal.K, cal.camera_from_ego, hood, config, on_frame=lambda i: bar.update(1))
-    bar.close()
+        # decode in a background thread (OpenCV releases the GIL): decoding and projection overlap
+        res = extract_elements(_prefetch(frames()), poses, cal.K, cal.camera_from_ego, hood, config,
+                               on_frame=lambda i: bar.update(1))
+        bar.close()
     ann = Annotation(clip_id=manifest["clip_id"], geo_origin=traj.origin, elements=res.elements, source="elements")
     record = clip.make_record(STAGE, stage_cfg, inputs)
     save_annotation(clip.path("elements"), ann, record)
     seconds = time.perf_counter() - t0
     counts = {c: len(ann.of_class(c)) for c in ("divider", "ped_crossing", "boundary")}
-    report = {"seconds": round(seconds, 3), "frames_used": len(used), "hood_rows": hood, "counts": counts, **res.stats}
+    report = {"seconds": round(seconds, 3), "frames_used": len(used), "hood_rows": hood, "poses": pose_source,
+              "decode": "shared with the pixel-map pass" if shared else "own",
+              "counts": counts, **res.stats}
     clip.save_report(STAGE, report)
     return StageResult(clip, ann, report, skipped=False)
 
 
-__all__ = ["ElementsConfig", "ElementsResult", "StageResult", "accumulate", "extract_elements", "run_stage", "STAGE"]
+__all__ = ["ElementsConfig", "ElementsResult", "EvidencePass", "SharedEvidence", "StageResult", "accumulate", "extract_elements", "run_stage", "STAGE"]

@@ -104,15 +104,15 @@ def paint_pieces(paint: np.ndarray, grid, min_area_cells: int):
     N = len(rr)
     if N == 0:
         return lab, []
-    node = np.full(lab.shape, -1, np.int32)
-    node[rr, cc] = np.arange(N, dtype=np.int32)
     H, W = lab.shape
+    lin = rr.astype(np.int64) * W + cc  # row-major: sorted
     src, dst, wts = [], [], []
     for dr, dc, w in ((0, 1, 1.0), (1, 0, 1.0), (1, 1, math.sqrt(2)), (1, -1, math.sqrt(2))):
         r2, c2 = rr + dr, cc + dc
         ok = (r2 < H) & (c2 >= 0) & (c2 < W)
-        b = np.full(N, -1, np.int64)
-        b[ok] = node[r2[ok], c2[ok]].astype(np.int64)
+        q = r2.astype(np.int64) * W + c2
+        k = np.minimum(np.searchsorted(lin, q), N - 1)
+        b = np.where(ok & (lin[k] == q), k, -1)
         m = b >= 0
         src.append(np.nonzero(m)[0])
         dst.append(b[m])
@@ -350,14 +350,15 @@ def _disk(radius_cells: float) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
 
 
-def road_like(d: dict, paint: np.ndarray, path_cells: np.ndarray, cfg, ahead_cells=None) -> tuple[np.ndarray, dict]:
+def road_like(d: dict, paint: np.ndarray, path_cells: np.ndarray, cfg, ahead_cells=None,
+              res: float = 0.1) -> tuple[np.ndarray, dict]:
     """Cells that look like road surface (bool) and a report.
 
     Road-like: seen, grey (chroma < ``road_chroma``; paint and the colour halo of a
     yellow line count as grey) and a paint-free ground darker than an Otsu threshold of
     the clip's seen ground, bounded by the asphalt on the driven path
     (``path_cells``; ``ahead_cells`` when the path itself was hardly seen): at least
-    median + 3 robust sigma and 1.12 x median, at most 1.8 x median."""
+    median + max(3 robust sigma, 12 levels) and 1.12 x median, at most 1.8 x median."""
     seen = d["seen"] > 0
     bg, ch = d["bg"], d["chroma"]
     grey = seen & (ch < cfg.road_chroma)
@@ -379,13 +380,14 @@ def road_like(d: dict, paint: np.ndarray, path_cells: np.ndarray, cfg, ahead_cel
         # (Otsu splits the asphalt itself when little else was seen), below 1.8x asphalt
         asphalt = float(np.median(path_vals))
         mad = 1.4826 * float(np.median(np.abs(path_vals - asphalt)))
-        lo = max(asphalt * 1.12, asphalt + 3.0 * mad)
+        lo = max(asphalt * 1.12, asphalt + 3.0 * mad, asphalt + 12.0)
         th = float(np.clip(th, lo, max(lo, asphalt * 1.8)))
         info["asphalt_grey"] = round(asphalt, 1)
     info["road_threshold"] = round(float(th), 1)
     dark = bg < th
     # paint on the road (its paint-free ground is dark), with the colour halo of yellow lines
-    near_paint = cv2.dilate(paint.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    k = max(3, int(round(0.5 / res)) | 1)
+    near_paint = cv2.dilate(paint.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
     return (grey | near_paint) & dark & seen, info
 
 
@@ -498,13 +500,15 @@ def road_mask(r0: np.ndarray, forbidden: np.ndarray, path_cells: np.ndarray, cfg
 
 
 def boundaries_from_road(road: np.ndarray, seen: np.ndarray, grid, cfg) -> list[np.ndarray]:
-    """Outline pieces of the road where the outside was seen too (world polylines)."""
+    """Outline pieces of the road where the outside was seen too (world polylines).
+
+    Outline cells within 0.4 m of an unseen cell are left out: there the outline is the
+    limit of the view, not a road edge."""
     res = grid.resolution
     contours, hier = cv2.findContours(road, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if hier is None:
         return []
     H, W = road.shape
-    # outside cells within 0.4 m of the outline must have been seen
     k = max(1, int(round(0.4 / res)))
     unseen_near = cv2.dilate((~seen).astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_RECT, (2 * k + 1, 2 * k + 1))) > 0
     out = []
@@ -582,11 +586,11 @@ def extend_to_unseen(line: np.ndarray, visited: np.ndarray, blocked, grid, max_e
         t = _end_tangent(out, at_end, reach=3.0)
         ds = np.arange(step, max_ext + 1e-9, step)
         q = p + ds[:, None] * t
-        vis = _sample_mask(visited.astype(np.uint8), grid, q)
+        vis = _sample_mask(visited, grid, q)
         if vis.all():
             continue  # seen all the way: the line really ends here
         k = int(np.argmin(vis))  # first unseen sample
-        if blocked is not None and _sample_mask(blocked.astype(np.uint8), grid, q[: k + 1]).any():
+        if blocked is not None and _sample_mask(blocked, grid, q[: k + 1]).any():
             continue
         if k == 0:
             continue
@@ -612,8 +616,8 @@ def _inside_fraction(mask: np.ndarray, grid, line: np.ndarray) -> float:
 
 
 def cross_profile(img: np.ndarray, valid: np.ndarray, grid, line: np.ndarray, half: float = 0.5, step: float = 0.05):
-    """Mean of ``img`` across ``line`` at offsets -half..half (m, left positive) over its
-    stations every 0.5 m that lie on ``valid`` cells; (offsets, profile) or None."""
+    """Mean of ``img`` (float32) across ``line`` at offsets -half..half (m, left positive)
+    over its stations every 0.5 m that lie on ``valid`` cells (uint8); (offsets, profile) or None."""
     q = resample_polyline(line, 0.5)
     if len(q) < 3:
         return None
@@ -624,8 +628,7 @@ def cross_profile(img: np.ndarray, valid: np.ndarray, grid, line: np.ndarray, ha
     pts = q[None, :, :] + offs[:, None, None] * n[None, :, :]
     c = _cells(grid, pts.reshape(-1, 2)).astype(np.float32)
     vals = cv2.remap(img, c[:, 0].reshape(1, -1), c[:, 1].reshape(1, -1), cv2.INTER_LINEAR, borderValue=-1)[0]
-    ok_c = cv2.remap(valid.astype(np.float32), c[:, 0].reshape(1, -1), c[:, 1].reshape(1, -1), cv2.INTER_NEAREST,
-                     borderValue=0)[0]
+    ok_c = cv2.remap(valid, c[:, 0].reshape(1, -1), c[:, 1].reshape(1, -1), cv2.INTER_NEAREST, borderValue=0)[0]
     vals = vals.reshape(len(offs), len(q))
     ok = (ok_c.reshape(len(offs), len(q)) > 0).all(axis=0)
     if ok.sum() < 3:
@@ -692,6 +695,35 @@ def _merge_doubles(items: list[dict], cfg) -> list[dict]:
 
 
 # =========================================================================== main
+def coarsen(d: dict, paint: np.ndarray, grid, f: int):
+    """The rasters pooled by ``f`` x ``f`` for the road surface: (rasters, paint, grid).
+
+    ``seen`` when at least half of a block was seen; ``bg`` / ``chroma`` the means over
+    its seen cells; ``paint`` when any cell is paint."""
+    from .geometry import PixelmapGrid
+
+    if f <= 1:
+        return d, paint, grid
+    H, W = paint.shape
+    Hc, Wc = -(-H // f), -(-W // f)
+
+    def pad(a):  # uint8, zeros added at the bottom / right
+        return cv2.copyMakeBorder(a, 0, Hc * f - H, 0, Wc * f - W, cv2.BORDER_CONSTANT, value=0)
+
+    def mean(a):
+        return cv2.resize(pad(a), (Wc, Hc), interpolation=cv2.INTER_AREA).astype(np.float32)
+
+    seen = d["seen"] > 0
+    s = mean(seen.view(np.uint8) * np.uint8(255)) / 255.0
+    out = {"seen": (s >= 0.5).astype(np.uint8)}
+    for k in ("bg", "chroma"):
+        out[k] = np.clip(np.round(mean(np.where(seen, d[k], np.uint8(0))) / np.maximum(s, 1e-6)), 0, 255).astype(np.uint8)
+    pc = cv2.dilate(pad(paint.view(np.uint8)), np.ones((f, f), np.uint8), anchor=(0, 0))[::f, ::f] > 0
+    r = grid.resolution
+    gc = PixelmapGrid(x0=grid.x0 + (f - 1) * r / 2.0, y0=grid.y0 - (f - 1) * r / 2.0, resolution=f * r, width=Wc, height=Hc)
+    return out, pc, gc
+
+
 def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
     """Elements (dividers, ped_crossings, boundaries) of an evidence grid; plus stats."""
     g = grid.grid()
@@ -705,9 +737,13 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
     # the ground 3-6 m ahead of the car: the asphalt reference when the path itself was
     # hardly seen (a short clip: the ground under the car is seen before it gets there)
     ahead = [P[:, :2] + dist * np.c_[np.cos(P[:, 2]), np.sin(P[:, 2])] for dist in (3.0, 4.5, 6.0)]
-    path_cells = _cells(g, path)
-    ref_cells = np.unique(np.round(_cells(g, np.vstack(ahead))), axis=0)  # each cell once (stops)
-    r0, rinfo = road_like(d, paint, path_cells, cfg, ref_cells)
+    # the road surface is worked out on coarser cells (road_resolution): 4x fewer at 0.2 m
+    fr = max(1, int(round(cfg.road_resolution / res)))
+    dc, paint_c, gc = coarsen(d, paint, g, fr)
+    res_c = gc.resolution
+    path_cells = _cells(gc, path)
+    ref_cells = np.unique(np.round(_cells(gc, np.vstack(ahead))), axis=0)  # each cell once (stops)
+    r0, rinfo = road_like(dc, paint_c, path_cells, cfg, ref_cells, res_c)
     stats: dict = {"paint_m2": round(float(paint.sum()) * res * res, 1), **rinfo}
     _, pieces = paint_pieces(paint, g, max(2, int(round(cfg.min_piece_length * 0.1 / (res * res)))))
     pieces = [p for p in pieces if p["length"] >= cfg.min_piece_length]
@@ -755,25 +791,27 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
         })
     solid_lines = [it["line"] for it in items
                    if it["painted"] >= 5.0 and it["painted"] / it["length"] >= cfg.solid_coverage]
-    bands, binfo = edge_bands(r0 | paint, g, solid_lines, cfg, crossings)
+    bands, binfo = edge_bands(r0 | paint_c, gc, solid_lines, cfg, crossings)
     stats["edge_lines"] = binfo
-    road = road_mask(r0, _fill_polys(r0.shape, g, bands), path_cells, cfg, res)
-    stats["road_m2"] = round(float(road.sum()) * res * res, 1)
+    forbidden = _fill_polys(r0.shape, gc, bands)
+    road = road_mask(r0, forbidden, path_cells, cfg, res_c)
+    stats["road_m2"] = round(float(road.sum()) * res_c * res_c, 1)
     elements: list[tuple[str, object, dict, float]] = []
     n_off_road = 0
     # lane lines lie inside the road; a bright curb beside a bright sidewalk passes the
     # paint test too, but it lies on the road's outline
-    road_core = cv2.erode(road, _disk(0.15 / res))
+    road_core = cv2.erode(road, _disk(0.15 / res_c))
     kept = []
     for it in items:
-        if it["length"] >= cfg.min_divider_length and _inside_fraction(road_core, g, it["line"]) >= 0.6:
+        if it["length"] >= cfg.min_divider_length and _inside_fraction(road_core, gc, it["line"]) >= 0.6:
             kept.append(it)
         elif it["length"] >= cfg.min_divider_length:
             n_off_road += 1
     items = _merge_doubles(kept, cfg)
     gray = d["gray"].astype(np.float32)
-    visited = d["visits"] > 0
-    blocked = _fill_polys(visited.shape, g, [c.buffer(0.5) for c in crossings]) if crossings else None
+    seen_u8 = seen.view(np.uint8)
+    visited = (d["visits"] > 0).astype(np.uint8)
+    blocked = _fill_polys(visited.shape, g, [c.buffer(0.5) for c in crossings]).astype(np.uint8) if crossings else None
     n_extended = 0
     for it in items:
         cov = it["painted"] / it["length"]
@@ -783,7 +821,7 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
         line = smooth_polyline(line, cfg.smooth_sigma, cfg.vertex_spacing)
         dip = None
         if cov >= cfg.solid_coverage and not it["double"]:
-            pr = cross_profile(gray, seen, g, line)
+            pr = cross_profile(gray, seen_u8, g, line)
             if pr is not None:
                 dip = double_dip(*pr)
                 it["double"] = dip >= cfg.double_dip
@@ -802,7 +840,7 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
         elements.append(("ped_crossing", poly, attrs, _confidence(poly.area, 0.8, 6.0)))
 
     # ------------------------------------------------------------ boundaries
-    runs = boundaries_from_road(road, seen, g, cfg)
+    runs = boundaries_from_road(road, dc["seen"] > 0, gc, cfg)
     stats["boundary_runs"] = len(runs)
     for b in join_boundaries(runs, cfg):
         b, _ = extend_to_unseen(b, visited, None, g, cfg.extend_boundary)

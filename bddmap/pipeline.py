@@ -64,12 +64,17 @@ def process_clip(video, info=None, clip_dir=None, config: PipelineConfig = Pipel
         res.stages["trajectory"] = "skipped" if r.skipped else "done"
         r = calibration.run_stage(clip, config.calibration, lanes_path=config.lanes_path, force=force, quiet=quiet)
         res.stages["calibration"] = "skipped" if r.skipped else "done"
-        r = pixelmap.run_stage(clip, config.pixelmap, force=force, quiet=quiet)
+        elements = _elements_stage()
+        # when the pixel map is rebuilt, the elements stage takes its frames from the same
+        # decoding pass (the video is decoded once for both)
+        shared = None
+        if elements is not None and (force or not pixelmap.is_up_to_date(clip, config.pixelmap)):
+            shared = elements.SharedEvidence()
+        r = pixelmap.run_stage(clip, config.pixelmap, force=force, quiet=quiet, frame_consumer=shared)
         res.stages["pixelmap"] = "skipped" if r.skipped else "done"
         res.pixelmap = r.meta
-        elements = _elements_stage()
         if elements is not None:
-            r = elements.run_stage(clip, force=force, quiet=quiet)
+            r = elements.run_stage(clip, force=force or shared is not None, quiet=quiet, evidence=shared)
             res.stages["elements"] = "skipped" if r.skipped else "done"
     except RejectedClip as rej:
         res.status, res.reason, res.message = "rejected", rej.reason, rej.message

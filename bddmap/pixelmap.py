@@ -76,39 +76,89 @@ class TiledMosaic:
             self.tiles[key] = t
         return t
 
+    def _blocks(self, r_lo: int, r_hi: int, c_lo: int, c_hi: int, row0: int, col0: int, create: bool):
+        """Tile overlaps of grid rows [r_lo, r_hi] x cols [c_lo, c_hi] (inclusive):
+        yields (tile or None, tile slices, patch slices) for a patch placed at (row0, col0)."""
+        T = self.tile
+        for tr in range(r_lo // T, r_hi // T + 1):
+            for tc in range(c_lo // T, c_hi // T + 1):
+                gr0, gr1 = max(tr * T, r_lo), min((tr + 1) * T - 1, r_hi)
+                gc0, gc1 = max(tc * T, c_lo), min((tc + 1) * T - 1, c_hi)
+                ts = (slice(gr0 - tr * T, gr1 - tr * T + 1), slice(gc0 - tc * T, gc1 - tc * T + 1))
+                ps = (slice(gr0 - row0, gr1 - row0 + 1), slice(gc0 - col0, gc1 - col0 + 1))
+                t = self._tile((tr, tc)) if create else self.tiles.get((tr, tc))
+                yield t, ts, ps
+
+    def _grow(self, r_lo, r_hi, c_lo, c_hi):
+        e = self.extent
+        self.extent = (r_lo, r_hi, c_lo, c_hi) if e is None else (
+            min(e[0], r_lo), max(e[1], r_hi), min(e[2], c_lo), max(e[3], c_hi))
+
+    @staticmethod
+    def _bbox(mask: np.ndarray, row0: int, col0: int):
+        rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
+        if len(rows) == 0:
+            return None
+        return int(row0 + rows[0]), int(row0 + rows[-1]), int(col0 + cols[0]), int(col0 + cols[-1])
+
     def write(self, patch: np.ndarray, valid: np.ndarray, row0: int, col0: int, index: int) -> int:
         """Write ``patch`` (h, w, 3) where ``valid`` (h, w) at grid (row0, col0); returns pixels written."""
         if index >= SOURCE_NONE:
             raise ValueError(f"frame index {index} does not fit uint16 source map")
         valid = np.ascontiguousarray(valid, dtype=bool)
-        rows, cols = np.nonzero(valid.any(axis=1))[0], np.nonzero(valid.any(axis=0))[0]
-        if len(rows) == 0:
+        box = self._bbox(valid, row0, col0)
+        if box is None:
             return 0
-        r_lo, r_hi = int(row0 + rows[0]), int(row0 + rows[-1])
-        c_lo, c_hi = int(col0 + cols[0]), int(col0 + cols[-1])
-        T = self.tile
         n = 0
-        for tr in range(r_lo // T, r_hi // T + 1):
-            for tc in range(c_lo // T, c_hi // T + 1):
-                # overlap of this tile with the patch, in grid coordinates
-                gr0, gr1 = max(tr * T, r_lo), min((tr + 1) * T - 1, r_hi)
-                gc0, gc1 = max(tc * T, c_lo), min((tc + 1) * T - 1, c_hi)
-                pr, pc = slice(gr0 - row0, gr1 - row0 + 1), slice(gc0 - col0, gc1 - col0 + 1)
-                m = valid[pr, pc]
-                if not m.any():
-                    continue
-                img, src = self._tile((tr, tc))
-                tr_, tc_ = slice(gr0 - tr * T, gr1 - tr * T + 1), slice(gc0 - tc * T, gc1 - tc * T + 1)
-                # OpenCV's masked copy and np.putmask are ~8x faster than boolean indexing
-                cv2.copyTo(patch[pr, pc], m.view(np.uint8), img[tr_, tc_])
-                np.putmask(src[tr_, tc_], m, index)
-                n += int(np.count_nonzero(m))
-        if self.extent is None:
-            self.extent = (r_lo, r_hi, c_lo, c_hi)
-        else:
-            e = self.extent
-            self.extent = (min(e[0], r_lo), max(e[1], r_hi), min(e[2], c_lo), max(e[3], c_hi))
+        for (img, src), ts, ps in self._blocks(*box, row0, col0, create=True):
+            m = valid[ps]
+            # OpenCV's masked copy and np.putmask are ~8x faster than boolean indexing
+            cv2.copyTo(patch[ps], m.view(np.uint8), img[ts])
+            np.putmask(src[ts], m, index)
+            n += int(np.count_nonzero(m))
+        self._grow(*box)
         self.frames_written += 1
+        return n
+
+    def claim(self, valid: np.ndarray, row0: int, col0: int, index: int):
+        """Give frame ``index`` the pixels of ``valid`` that no frame owns yet (source map only).
+
+        Returns the bounding box (r_lo, r_hi, c_lo, c_hi) of what it got, or None.  Claiming
+        frames from the newest to the oldest gives each pixel to the newest frame that sees it.
+        """
+        if index >= SOURCE_NONE:
+            raise ValueError(f"frame index {index} does not fit uint16 source map")
+        box = self._bbox(valid, row0, col0)
+        if box is None:
+            return None
+        got = None
+        for (img, src), ts, ps in self._blocks(*box, row0, col0, create=True):
+            m = valid[ps] & (src[ts] == SOURCE_NONE)
+            if m.any():
+                np.putmask(src[ts], m, index)
+                b = self._bbox(m, ps[0].start + row0, ps[1].start + col0)
+                got = b if got is None else (min(got[0], b[0]), max(got[1], b[1]), min(got[2], b[2]), max(got[3], b[3]))
+        if got is not None:
+            self._grow(*got)
+        return got
+
+    def paint(self, patch: np.ndarray, row0: int, col0: int, index: int, release: bool = False) -> int:
+        """Write ``patch`` where the source map says ``index`` (``release``: give those pixels back
+        to no frame instead, for a claimed frame that never arrived)."""
+        h, w = patch.shape[:2]
+        n = 0
+        for t, ts, ps in self._blocks(row0, row0 + h - 1, col0, col0 + w - 1, row0, col0, create=False):
+            if t is None:
+                continue
+            img, src = t
+            m = src[ts] == index
+            if release:
+                np.putmask(src[ts], m, SOURCE_NONE)
+                continue
+            cv2.copyTo(patch[ps], m.view(np.uint8), img[ts])
+            n += int(np.count_nonzero(m))
+        if n:
+            self.frames_written += 1
         return n
 
     def grid(self) -> PixelmapGrid:
@@ -197,21 +247,11 @@ def ipm_footprint(K, cam_from_ego, width: int, height: int, hood_rows: int, cfg:
 
 
 def warp_frame(frame: np.ndarray, pose, fp: IpmFootprint, grid_from_world: np.ndarray):
-    """Warp one frame onto the grid.  Returns (patch (h,w,3), valid (h,w), row0, col0) or None."""
-    W_e = world_from_ego(np.asarray(pose, dtype=float))
-    grid_from_ego = grid_from_world @ W_e
-    poly_g = transform_points(grid_from_ego, fp.ego_polygon)
-    c0, r0 = np.floor(poly_g.min(axis=0)).astype(int)
-    c1, r1 = np.ceil(poly_g.max(axis=0)).astype(int)
-    w, h = c1 - c0 + 1, r1 - r0 + 1
-    shift_local = np.array([[1.0, 0, -c0], [0, 1.0, -r0], [0, 0, 1.0]])
-    shift_crop = np.array([[1.0, 0, 0], [0, 1.0, fp.v0], [0, 0, 1.0]])
-    M = shift_local @ grid_from_ego @ fp.ego_from_image @ shift_crop
-    crop = frame[fp.v0 : fp.v1 + 1]
-    patch = cv2.warpPerspective(crop, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    valid = np.zeros((h, w), np.uint8)
-    cv2.fillPoly(valid, [np.round((poly_g - [c0, r0]) * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
-    return patch, valid.astype(bool), int(r0), int(c0)
+    """Warp one frame's whole footprint onto the grid: (patch (h,w,3), valid (h,w), row0, col0)."""
+    grid_from_ego, valid, r0, c0 = _footprint_in_grid(pose, fp, grid_from_world)
+    h, w = valid.shape
+    patch, _, _ = warp_region(frame, grid_from_ego, fp, (r0, r0 + h - 1, c0, c0 + w - 1))
+    return patch, valid, r0, c0
 
 
 # --------------------------------------------------------------------------- driver
@@ -242,6 +282,49 @@ def _prefetch(frames: Iterable, depth: int = 8) -> Iterator:
         raise err[0]
 
 
+def _footprint_in_grid(pose, fp: IpmFootprint, grid_from_world: np.ndarray):
+    """(grid_from_ego, local mask (h, w) bool, row0, col0) of one frame's IPM footprint."""
+    grid_from_ego = grid_from_world @ world_from_ego(np.asarray(pose, dtype=float))
+    poly_g = transform_points(grid_from_ego, fp.ego_polygon)
+    c0, r0 = np.floor(poly_g.min(axis=0)).astype(int)
+    c1, r1 = np.ceil(poly_g.max(axis=0)).astype(int)
+    valid = np.zeros((r1 - r0 + 1, c1 - c0 + 1), np.uint8)
+    cv2.fillPoly(valid, [np.round((poly_g - [c0, r0]) * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
+    return grid_from_ego, valid.astype(bool), int(r0), int(c0)
+
+
+def warp_region(frame: np.ndarray, grid_from_ego: np.ndarray, fp: IpmFootprint, box) -> tuple[np.ndarray, int, int]:
+    """Warp only the grid rectangle ``box`` = (r_lo, r_hi, c_lo, c_hi) of one frame's IPM."""
+    r_lo, r_hi, c_lo, c_hi = box
+    shift_local = np.array([[1.0, 0, -c_lo], [0, 1.0, -r_lo], [0, 0, 1.0]])
+    shift_crop = np.array([[1.0, 0, 0], [0, 1.0, fp.v0], [0, 0, 1.0]])
+    M = shift_local @ grid_from_ego @ fp.ego_from_image @ shift_crop
+    patch = cv2.warpPerspective(frame[fp.v0 : fp.v1 + 1], M, (c_hi - c_lo + 1, r_hi - r_lo + 1),
+                                flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return patch, r_lo, c_lo
+
+
+def plan_ownership(mosaic: TiledMosaic, poses: np.ndarray, indices, fp: IpmFootprint) -> dict[int, tuple]:
+    """Which frame writes which pixel, before any image is read.
+
+    The newest frame that sees a pixel writes it (paper: "pixels are overwritten by the
+    most recent frame"), so claiming footprints from the newest frame to the oldest
+    fills the source map exactly as overwriting in time order would.  Returns
+    {frame index: bounding box of its pixels}; a moving car leaves each frame only a
+    thin band, so the image pass then warps a small fraction of every footprint.
+    """
+    G = mosaic.grid_from_world()
+    boxes = {}
+    for i in sorted(indices, reverse=True):
+        if not np.all(np.isfinite(poses[i])):
+            continue
+        _, valid, r0, c0 = _footprint_in_grid(poses[i], fp, G)
+        box = mosaic.claim(valid, r0, c0, i)
+        if box is not None:
+            boxes[i] = box
+    return boxes
+
+
 def build_mosaic(
     frames: Iterable[tuple[int, np.ndarray]],
     poses: np.ndarray,
@@ -251,23 +334,41 @@ def build_mosaic(
     cfg: PixelmapConfig,
     on_frame: Callable[[int], None] | None = None,
     prefetch: bool = True,
+    indices=None,
+    image_size: tuple[int, int] | None = None,
 ) -> TiledMosaic:
-    """IPM every (index, frame) onto a TiledMosaic in the given order (newest last wins).
+    """IPM every (index, frame) onto a TiledMosaic; the newest frame that sees a pixel wins.
 
     ``poses`` (N, 3) world_from_ego per frame index; K, cam_from_ego per data_spec/frames.md.
+    ``indices``: the frame indices ``frames`` will yield (default
+    ``range(0, N, cfg.frame_step)``); ``image_size`` (W, H) of the frames (default: from
+    the principal point of K, which bddmap puts at the image centre).  Ownership is
+    planned first (``plan_ownership``); each frame then warps only the pixels it owns.
     """
+    if indices is None:
+        indices = range(0, len(poses), cfg.frame_step)
+    if image_size is None:
+        image_size = (int(round(2 * K[0, 2] + 1)), int(round(2 * K[1, 2] + 1)))
     mosaic = TiledMosaic(cfg.resolution, cfg.tile)
     G = mosaic.grid_from_world()
-    fp = None
+    fp = ipm_footprint(K, cam_from_ego, image_size[0], image_size[1], hood_rows, cfg)
+    boxes = plan_ownership(mosaic, poses, indices, fp)
+    seen = set()
     it = _prefetch(frames) if prefetch else iter(frames)
     for index, frame in it:
-        if fp is None:
-            fp = ipm_footprint(K, cam_from_ego, frame.shape[1], frame.shape[0], hood_rows, cfg)
-        if np.all(np.isfinite(poses[index])):
-            patch, valid, r0, c0 = warp_frame(frame, poses[index], fp, G)
-            mosaic.write(patch, valid, r0, c0, index)
+        box = boxes.get(index)
+        if box is not None:
+            if frame.shape[1::-1] != tuple(image_size):
+                raise ValueError(f"frame {index} is {frame.shape[1]}x{frame.shape[0]}, expected {image_size}")
+            grid_from_ego = G @ world_from_ego(np.asarray(poses[index], dtype=float))
+            patch, r0, c0 = warp_region(frame, grid_from_ego, fp, box)
+            mosaic.paint(patch, r0, c0, index)
+            seen.add(index)
         if on_frame is not None:
             on_frame(index)
+    for index in set(boxes) - seen:  # planned but never delivered (a video shorter than its trajectory)
+        r_lo, r_hi, c_lo, c_hi = boxes[index]
+        mosaic.paint(np.zeros((r_hi - r_lo + 1, c_hi - c_lo + 1, 3), np.uint8), r_lo, c_lo, index, release=True)
     return mosaic
 
 
@@ -328,10 +429,26 @@ def hood_rows_for_clip(video, calibration, frame_count: int, moving=None, margin
     return int(min(H - 2, H - hood_v + int(np.ceil(margin_frac * H))))
 
 
-def run_stage(clip, config: PixelmapConfig = PixelmapConfig(), force: bool = False, quiet: bool = True) -> StageResult:
+def is_up_to_date(clip, config: PixelmapConfig = PixelmapConfig()) -> bool:
+    """Whether the clip's pixel map is up to date for ``config`` (run_stage would skip)."""
+    from .ingest import load_manifest, source_paths
+
+    video, _ = source_paths(clip, load_manifest(clip))
+    inputs = {"video": video, "trajectory": clip.path("trajectory"), "calibration": clip.path("calibration")}
+    return clip.is_up_to_date("pixelmap_meta", STAGE, {"pixelmap": config.to_json()}, inputs,
+                              outputs=("pixelmap", "pixelmap_source"))
+
+
+def run_stage(clip, config: PixelmapConfig = PixelmapConfig(), force: bool = False, quiet: bool = True,
+              frame_consumer=None) -> StageResult:
     """The pixel-map stage of a calibrated clip folder: writes ``pixelmap.png``,
     ``pixelmap_source.png`` and ``pixelmap.json`` (written last: it carries the
-    provenance of all three).  Skips when up to date."""
+    provenance of all three).  Skips when up to date.
+
+    ``frame_consumer``: an object with ``start(poses, K, cam_from_ego, hood_rows,
+    frame_count)`` and ``__call__(index, frame)`` that sees every decoded frame (in the
+    decode thread), so a later stage needs no second decode (``elements.SharedEvidence``).
+    """
     import time
 
     from .calibration import load_calibration
@@ -363,11 +480,18 @@ def run_stage(clip, config: PixelmapConfig = PixelmapConfig(), force: bool = Fal
     # frames the car stood still at add nothing but overwrite with the same view: keep them
     # (the newest frame wins, as the paper does) but never beyond the trajectory.
     bar = progress(total=(n + config.frame_step - 1) // config.frame_step, desc="pixelmap", quiet=quiet, unit="frame")
+    if frame_consumer is not None:
+        frame_consumer.start(poses, cal.K, cal.camera_from_ego, hood, n)
+
+    def frames(v):
+        for i, f in v.iter_frames(0, n, config.frame_step):
+            if frame_consumer is not None:
+                frame_consumer(i, f)
+            yield i, f
+
     with VideoReader(video, frame_count=n) as v:
-        mosaic = build_mosaic(
-            v.iter_frames(0, n, config.frame_step), poses, cal.K, cal.camera_from_ego, hood, config,
-            on_frame=lambda i: bar.update(1),
-        )
+        mosaic = build_mosaic(frames(v), poses, cal.K, cal.camera_from_ego, hood, config,
+                              on_frame=lambda i: bar.update(1))
     bar.close()
     if mosaic.extent is None:
         from .errors import InputError

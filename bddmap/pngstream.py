@@ -32,7 +32,7 @@ class PngStreamWriter:
     [0, 1, 2, 3]
     """
 
-    def __init__(self, fileobj, width: int, height: int, channels: int = 3, dtype=np.uint8, level: int = 3):
+    def __init__(self, fileobj, width: int, height: int, channels: int = 3, dtype=np.uint8, level: int = 1):
         if channels not in (1, 3):
             raise ValueError("channels must be 1 (gray) or 3 (BGR)")
         self.f = fileobj

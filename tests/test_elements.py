@@ -9,7 +9,6 @@ from shapely.geometry import LineString
 
 from bddmap import elements, pixelmap
 from bddmap.annotation import load_annotation
-from bddmap.clipdir import ClipDir
 from bddmap.elements import ElementsConfig
 from bddmap.elements_detect import EvidenceGrid, FrameEvidence
 from bddmap.elements_eval import evaluate_clip, seen_area, truth_clip_folder, truth_in_area
@@ -144,7 +143,10 @@ def test_known_markings_position_and_style(tmp_path):
         assert e.attributes["style"] == ("solid" if abs(y0) > 3 else "dashed")
         assert e.attributes["color"] == "white"
         assert e.geometry.length > 15.0  # dashes 9 m apart are one line
-    assert not res.annotation.of_class("boundary")  # the asphalt reaches 40 m to each side
+    # the asphalt reaches 40 m to each side: no boundary (at most short, unconfident
+    # pieces where the view ends -- data_spec/elements.md, limits)
+    for b in res.annotation.of_class("boundary"):
+        assert b.geometry.length < 10.0 and b.confidence < 0.4, b
 
 
 def test_no_markings_gives_an_empty_valid_file(tmp_path):

@@ -102,6 +102,11 @@ def test_wrong_stage_or_config_fails_cleanly(ds, tiny_frontend, tmp_path, capsys
         rc = main(["train", str(ds), "--stage", "fusion", "--epochs", "1", "--quiet", "--out", str(tmp_path / "x.pt"), *extra])
         err = capsys.readouterr().err.strip()
         assert rc == 1 and "\n" not in err and err.startswith("bddmap train: error:")
+    # --out never overwrites a checkpoint of the other stage
+    rc = main(["train", str(ds), "--stage", "frontend", "--epochs", "1", "--quiet", "--out", str(fusion)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and "is a fusion checkpoint; refusing to overwrite it" in err
+    assert load_fusion(fusion)[1]["stage"] == "fusion"
     # a damaged frontend checkpoint
     bad = tmp_path / "bad.pt"
     bad.write_bytes(tiny_frontend.checkpoint.read_bytes()[:300])

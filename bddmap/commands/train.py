@@ -19,7 +19,7 @@ def add_arguments(p) -> None:
     p.add_argument("--ablation", choices=[a for a in ABLATIONS if a != "full"],
                    help="fusion: one ablation of the paper's table 3")
     budget = p.add_mutually_exclusive_group()
-    budget.add_argument("--epochs", type=positive_int, metavar="N", help="epochs (default: frontend 10, fusion 2)")
+    budget.add_argument("--epochs", type=positive_int, metavar="N", help="epochs (default 10)")
     budget.add_argument("--minutes", type=positive_float, metavar="M", help="train for about M minutes instead")
     p.add_argument("--out", type=Path, metavar="CKPT",
                    help="checkpoint to write (default DATASET/checkpoints/frontend.pt, fusion[_ABLATION].pt)")
@@ -28,7 +28,7 @@ def add_arguments(p) -> None:
                         "default DATASET/checkpoints/frontend.pt")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0): same seed, same run")
     p.add_argument("--batch-size", type=positive_int, metavar="B", help="frames (frontend, default 8) or clips (fusion, default 1)")
-    p.add_argument("--threads", type=positive_int, metavar="N", help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--threads", type=positive_int, metavar="N", help="torch CPU threads (default: torch's choice; on a busy machine 1 can be several times faster)")
     add_quiet(p)
 
 

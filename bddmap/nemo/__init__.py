@@ -11,11 +11,25 @@ Tensor-level API (tensor layouts and frames: ``data_spec/nemo.md``):
 * ``save_checkpoint`` / ``load_checkpoint`` / ``load_into``.
 """
 
-from .baselines import Maxpool, Overwrite
-from .bigmap import ClipPlane, PlaneSpec, TiledMap
-from .checkpoint import load_checkpoint, load_into, save_checkpoint
-from .config import ABLATIONS, PRESETS, NemoConfig, ablation, preset
-from .model import ClipOutput, FuserBase, NeMO, StreamFuser, clip_loss, fuse_step, unroll_clip
+import importlib
+
+# Names are imported on first use (PEP 562), so ``import bddmap.nemo.config`` (the
+# CLI does, to list ablations) does not pay for importing torch.
+_WHERE = {
+    "Maxpool": "baselines", "Overwrite": "baselines",
+    "ClipPlane": "bigmap", "PlaneSpec": "bigmap", "TiledMap": "bigmap",
+    "load_checkpoint": "checkpoint", "load_into": "checkpoint", "save_checkpoint": "checkpoint",
+    "ABLATIONS": "config", "PRESETS": "config", "NemoConfig": "config", "ablation": "config", "preset": "config",
+    "ClipOutput": "model", "FuserBase": "model", "NeMO": "model", "StreamFuser": "model", "clip_loss": "model",
+    "fuse_step": "model", "unroll_clip": "model",
+}
+
+
+def __getattr__(name):
+    if name in _WHERE:
+        return getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "ABLATIONS",

@@ -51,7 +51,7 @@ __all__ = ["STAGES", "TrainResult", "load_fusion", "miou", "train_frontend", "tr
 
 STAGES = ("frontend", "fusion")
 CLASS_NAMES = ("divider", "ped_crossing", "boundary")
-DEFAULT_EPOCHS = {"frontend": 10, "fusion": 2}
+DEFAULT_EPOCHS = {"frontend": 10, "fusion": 10}
 
 
 @dataclass
@@ -132,6 +132,29 @@ def _default_out(data: NemoData, name: str) -> Path:
     return data.root / "checkpoints" / f"{name}.pt"
 
 
+def _check_out(out: Path, stage: str) -> None:
+    """Refuse to overwrite a checkpoint of the other stage (a rerun of the same stage replaces its file)."""
+    import warnings
+
+    from .checkpoint import FORMAT as FUSION_FORMAT
+    from .frontend import FORMAT as FRONTEND_FORMAT
+
+    if out.is_dir():
+        raise InputError("--out is a folder; give a checkpoint file name", out)
+    if not out.is_file():
+        return
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            fmt = torch.load(out, map_location="cpu", weights_only=True).get("format")
+    except Exception:
+        return  # not a checkpoint (or damaged): replaced
+    other = {"frontend": FUSION_FORMAT, "fusion": FRONTEND_FORMAT}[stage]
+    if fmt == other:
+        what = "fusion" if stage == "frontend" else "frontend"
+        raise InputError(f"is a {what} checkpoint; refusing to overwrite it with the {stage} stage (choose another --out)", out)
+
+
 # --------------------------------------------------------------------------- frontend
 def _frontend_eval(net: IpmFrontend, loader) -> tuple[float, dict]:
     net.eval()
@@ -160,6 +183,7 @@ def train_frontend(dataset, out=None, preset: str = "cpu", cfg: FrontendConfig |
     data = dataset if isinstance(dataset, NemoData) else NemoData(dataset)
     cfg = cfg or frontend_preset(preset)
     out = Path(out) if out is not None else _default_out(data, "frontend")
+    _check_out(out, "frontend")
     train_ids, val_ids = data.scene_ids("train"), data.scene_ids("val")
     if not train_ids:
         raise InputError("no train scene has a reviewed annotation.json (the ground truth for training)", data.root)
@@ -300,7 +324,7 @@ def load_fusion(path, expected: NemoConfig | None = None) -> tuple[NeMO, dict]:
     return model, meta
 
 
-def _fusion_eval(model: NeMO, loader, grid) -> tuple[float, dict]:
+def _fusion_eval(model: NeMO, loader, grid, weight=None) -> tuple[float, dict]:
     model.eval()
     tot, n = 0.0, 0
     inter, union = np.zeros(3), np.zeros(3)
@@ -308,7 +332,7 @@ def _fusion_eval(model: NeMO, loader, grid) -> tuple[float, dict]:
         for batch, plane in loader:
             out = model.forward_clip(batch["bev"], batch["poses"], plane, grid, batch["mask"])
             B = len(batch["poses"])
-            tot += float(model.loss(out, batch["plane_target"])) * B
+            tot += float(model.loss(out, batch["plane_target"], weight)) * B
             n += B
             i, u = miou_counts(out.logits.argmax(1), batch["plane_target"], out.observed)
             inter += i
@@ -320,12 +344,14 @@ def _fusion_eval(model: NeMO, loader, grid) -> tuple[float, dict]:
 def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str | None = None,
                  cfg: NemoConfig | None = None, epochs: int | None = None, minutes: float | None = None, seed: int = 0,
                  batch_size: int = 1, lr: float = 1e-3, weight_decay: float = 1e-7, quiet: bool = False,
-                 max_steps: int | None = None, plane: int | None = None) -> TrainResult:
+                 max_steps: int | None = None, plane: int | None = None,
+                 class_weight: tuple | None = None) -> TrainResult:
     """Train NeMO on the training clips with a frozen frontend; returns a :class:`TrainResult`.
 
     ``frontend``: a frontend checkpoint (``bddmap train --stage frontend``), an
     :class:`IpmFrontend`, or a folder of BEV prediction files (an external frontend).
-    ``cfg`` overrides ``preset`` + ``ablation``; ``plane`` the plane side (default :func:`plane_cells`).
+    ``cfg`` overrides ``preset`` + ``ablation``; ``plane`` the plane side (default :func:`plane_cells`);
+    ``class_weight`` (4 weights) weighs the cross-entropy (default: none, as the paper).
     """
     t0 = time.perf_counter()
     data = dataset if isinstance(dataset, NemoData) else NemoData(dataset)
@@ -337,6 +363,7 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
             cfg = apply_ablation(cfg, ablation)
     name = "fusion" if ablation in (None, "full") else f"fusion_{ablation}"
     out = Path(out) if out is not None else _default_out(data, name)
+    _check_out(out, "fusion")
     train_ids, val_ids = data.scene_ids("train"), data.scene_ids("val")
     if not train_ids:
         raise InputError("no train scene has a reviewed annotation.json (the ground truth for training)", data.root)
@@ -370,6 +397,7 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
     val_loader = (torch.utils.data.DataLoader(val_ds, batch_size=batch_size, collate_fn=coll)
                   if val_ds is not None and len(val_ds) else None)
     opt = _adam(model, lr, weight_decay)
+    weight = None if class_weight is None else torch.tensor([float(w) for w in class_weight], dtype=torch.float32)
     budget = _Budget(epochs, minutes, "fusion", max_steps)
     what = (f"fusion NeMO ({cfg.preset}{'' if name == 'fusion' else ', ' + ablation}, {n_parameters(model) / 1e3:.0f} k "
             f"params, bev {grid.rows}x{grid.cols} @ {grid.resolution} m, plane {P}x{P})")
@@ -377,7 +405,7 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
                  "bev_grid": {"rows": grid.rows, "cols": grid.cols, "resolution": grid.resolution, "x_min": grid.x_min},
                  "plane": P, "frontend": finfo, "train_scenes": len(train_ids), "val_scenes": len(val_ids),
                  "train_clips": len(train_ds), "T": data.T, "D": data.D, "lr": lr, "weight_decay": weight_decay,
-                 "batch_size": batch_size}
+                 "batch_size": batch_size, "class_weight": None if weight is None else weight.tolist()}
     best, best_epoch, history, train_loss, epoch = math.inf, 0, [], math.nan, 0
     model.train()
     while epoch < budget.epochs and not budget.out_of_time():
@@ -386,7 +414,7 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
         bar = progress(loader, desc=f"fusion epoch {epoch}", quiet=quiet, unit="clip" if batch_size == 1 else "batch")
         for batch, plane_spec in bar:
             out_c = model.forward_clip(batch["bev"], batch["poses"], plane_spec, grid, batch["mask"])
-            loss = model.loss(out_c, batch["plane_target"])
+            loss = model.loss(out_c, batch["plane_target"], weight)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -399,7 +427,7 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
                 break
         bar.close()
         train_loss = tot / max(n, 1)
-        val_loss, val_iou = _fusion_eval(model, val_loader, grid) if val_loader is not None else (None, None)
+        val_loss, val_iou = _fusion_eval(model, val_loader, grid, weight) if val_loader is not None else (None, None)
         history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "val_miou": val_iou})
         score = val_loss if val_loss is not None else train_loss
         if score < best:

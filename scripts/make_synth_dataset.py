@@ -1,0 +1,150 @@
+#!/usr/bin/env python
+"""The reference BDD-Map-like dataset, trained models and benchmark, in one script.
+
+1. ``bddmap synth``: N_train + N_val synthetic clips, varied scenarios and GPS noise.
+2. ``bddmap build-dataset``: the real pipeline (trajectory, calibration, pixel map,
+   pre-annotations) over all of them, with the rejection report.
+3. Annotations "from the truth", as a reviewer would draw them on each pixel map:
+   the pixel map is built with the *estimated* poses, so a marking appears where the
+   estimated pose of the frame that saw it puts it.  Every true vertex is moved
+   accordingly (into the ego frame of the nearest true pose, back out with that
+   frame's estimated pose) and written as the clip's ``annotation.json``.  The
+   per-frame ground truth in the ego grid is then the truth itself.
+4. ``bddmap train --stage frontend`` and ``--stage fusion`` (cpu preset), with time budgets.
+5. ``bddmap benchmark`` on the val split: Overwrite, Maxpool, NeMO at pose noise 0, 0.1, 0.5.
+
+    .venv/bin/python scripts/make_synth_dataset.py --out runs/synth [--train 40 --val 8] [--full]
+
+Defaults: 40 training + 8 validation scenes of 20 s at 640x360 (about an hour
+here with the default time budgets); ``--full`` makes BDD-sized clips (40 s at
+1280x720).  Every step is resumable: rerunning skips what is up to date.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+from shapely.geometry import LineString, Polygon
+
+SCENARIOS = ("straight", "curve", "intersection", "mixed")
+
+
+def sh(*args, quiet=False):
+    cmd = [sys.executable, "-m", "bddmap", *map(str, args)]
+    print("$ bddmap " + " ".join(map(str, args)), flush=True)
+    r = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=None if not quiet else subprocess.PIPE, text=True)
+    if r.stdout.strip():
+        print(r.stdout.strip().splitlines()[-1], flush=True)
+    if r.returncode != 0:
+        raise SystemExit(f"make_synth_dataset: `bddmap {args[0]}` failed (exit {r.returncode})")
+    return r.stdout
+
+
+def truth_on_estimated_map(truth_dir: Path, clip_dir: Path) -> int:
+    """Write the clip's annotation.json: the true map as drawn on its pixel map (see module doc)."""
+    from bddmap.annotation import Annotation, Element, load_annotation, save_annotation
+    from bddmap.clipdir import ClipDir
+    from bddmap.geometry import inverse, transform_points, world_from_ego
+    from bddmap.trajectory import load_trajectory
+
+    clip = ClipDir(clip_dir)
+    if clip.exists("annotation"):
+        return 0  # a person's (or an earlier run's) annotation is never overwritten
+    truth = load_annotation(truth_dir / "map.json")
+    P = json.loads((truth_dir / "poses.json").read_text())
+    true_poses = np.array([[f["x"], f["y"], f["yaw"]] for f in P["frames"]])
+    est = load_trajectory(clip).poses
+    n = min(len(true_poses), len(est))
+    true_poses, est = true_poses[:n], est[:n]
+    tree = cKDTree(true_poses[:, :2])
+    M = world_from_ego(est) @ inverse(world_from_ego(true_poses))  # (n, 3, 3): est_world_from_true_world per frame
+
+    def move(coords):
+        pts = np.asarray(coords, float)
+        # densify to <= 1 m so the warp follows the pose error along long elements
+        out = [pts[0]]
+        for a, b in zip(pts[:-1], pts[1:]):
+            k = max(1, int(np.ceil(np.linalg.norm(b - a) / 1.0)))
+            out.extend(a + (b - a) * t for t in np.arange(1, k + 1) / k)
+        pts = np.asarray(out)
+        _, k = tree.query(pts)
+        return np.einsum("nij,nj->ni", M[k][:, :2, :], np.c_[pts, np.ones(len(pts))])
+
+    els = []
+    for e in truth.elements:
+        if isinstance(e.geometry, Polygon):
+            g = Polygon(move(np.asarray(e.geometry.exterior.coords)[:-1]))
+        else:
+            g = LineString(move(e.geometry.coords)).simplify(0.02)
+        els.append(Element(e.id, e.cls, g, dict(e.attributes), 1.0))
+    geo = load_trajectory(clip).origin
+    ann = Annotation(clip_id=clip_dir.name, geo_origin=geo, elements=tuple(els), source="review")
+    save_annotation(clip.path("annotation"), ann)
+    return len(els)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--train", type=int, default=40)
+    ap.add_argument("--val", type=int, default=8)
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--size", default="640x360")
+    ap.add_argument("--full", action="store_true", help="BDD-sized clips: 40 s at 1280x720")
+    ap.add_argument("--frontend-minutes", type=float, default=12.0)
+    ap.add_argument("--fusion-minutes", type=float, default=15.0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--noise", default="0,0.1,0.5")
+    ap.add_argument("--skip-train", action="store_true", help="only Overwrite and Maxpool (no NeMO) in the benchmark")
+    args = ap.parse_args()
+    if args.full:
+        args.duration, args.size = 40.0, "1280x720"
+    t0 = time.time()
+    src, ds = args.out / "source", args.out / "dataset"
+    n = args.train + args.val
+    have = {p.stem for p in (src / "videos").glob("*.mov")} if (src / "videos").is_dir() else set()
+    rng = np.random.default_rng(args.seed)
+    for i in range(n):
+        sigma = float(rng.uniform(1.5, 4.0))
+        scen = SCENARIOS[i % len(SCENARIOS)]
+        if len(have) >= n:
+            break
+        sh("synth", src, "--seed", args.seed + i, "--duration", args.duration, "--size", args.size,
+           "--scenario", scen, "--gps-sigma", f"{sigma:.2f}", "--quiet")
+        have = {p.stem for p in (src / "videos").glob("*.mov")}
+    val_fraction = args.val / n
+    sh("build-dataset", src / "videos", src / "info", "--out", ds, "--workers", args.workers,
+       "--val-fraction", f"{val_fraction:.6f}", "--quiet")
+    print((ds / "summary.md").read_text())
+    idx = json.loads((ds / "index.json").read_text())
+    n_ann = 0
+    for row in idx["clips"]:
+        if row["status"] == "accepted":
+            n_ann += truth_on_estimated_map(src / "truth" / row["clip_id"], ds / "clips" / row["clip_id"]) > 0
+    print(f"annotations from the truth written for {n_ann} clips")
+    methods = "overwrite,maxpool"
+    extra = []
+    if not args.skip_train:
+        sh("train", ds, "--stage", "frontend", "--minutes", args.frontend_minutes, "--threads", 1, "--quiet")
+        sh("train", ds, "--stage", "fusion", "--minutes", args.fusion_minutes, "--threads", 1, "--quiet")
+        methods += ",nemo"
+        extra = ["--checkpoint", ds / "checkpoints" / "fusion.pt"]
+    else:
+        sh("train", ds, "--stage", "frontend", "--minutes", args.frontend_minutes, "--threads", 1, "--quiet")
+    sh("benchmark", ds, "--split", "val", "--methods", methods, "--noise", args.noise,
+       "--frontend", ds / "checkpoints" / "frontend.pt", *extra, "--quiet")
+    print((ds / "benchmark" / "results.md").read_text())
+    print(f"make_synth_dataset: done in {(time.time() - t0) / 60:.1f} min; results in {ds / 'benchmark'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
