@@ -83,6 +83,19 @@ class ClipDir:
         self.root.mkdir(parents=True, exist_ok=True)
         return self
 
+    def remove_stale_temps(self) -> int:
+        """Delete temporary files a killed run left behind (``.<name>.<random>.tmp<ext>``,
+        see ``bddmap.io.atomic_path``); the final files are never touched.  Call it only
+        while no other process works on this clip folder."""
+        n = 0
+        for d in (self.root, self.root / "reports"):
+            if d.is_dir():
+                for p in d.glob(".*.tmp*"):
+                    if p.is_file():
+                        p.unlink(missing_ok=True)
+                        n += 1
+        return n
+
     # ------------------------------------------------------------------ json
     def load_json(self, name: str) -> Any:
         return read_json(self.path(name), what=f"{FILES.get(name, name)}")

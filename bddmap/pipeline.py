@@ -57,6 +57,7 @@ def process_clip(video, info=None, clip_dir=None, config: PipelineConfig = Pipel
     t0 = time.perf_counter()
     ing = ingest(video, info=info, clip_dir=clip_dir, force=force, quiet=quiet)
     clip = ing.clip
+    clip.remove_stale_temps()  # what a killed earlier run may have left (never a final file)
     res = ClipResult(clip, "accepted")
     res.stages["ingest"] = "skipped" if ing.skipped else "done"
     try:

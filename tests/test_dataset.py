@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import pytest
 
 from bddmap.cli import main
@@ -68,6 +69,17 @@ def test_batch_isolates_failures_and_resumes(source, tmp_path, capsys):
     for r in idx["clips"]:
         if r["status"] == "accepted":
             assert set(r["stages"].values()) == {"skipped"}
+    # BDD100K attribute labels (the paper's weather / time-of-day / scene figure)
+    labels = tmp_path / "labels.json"
+    labels.write_text(json.dumps([{"name": f"{cid}.jpg", "attributes": {"weather": w, "timeofday": "daytime", "scene": "city street"}}
+                                  for cid, w in zip(sorted(rows), ["clear", "rainy", "clear", "snowy"])]))
+    assert main(["build-dataset", str(source / "videos"), str(source / "info"), "--out", str(ds), "--workers", "1",
+                 "--quiet", "--attributes", str(labels)]) == 0
+    stats = json.loads((ds / "stats.json").read_text())
+    assert sum(stats["weather"].values()) == len(accepted) and stats["timeofday"] == {"daytime": len(accepted)}
+    for key in ("weather", "timeofday", "scene", "elements"):
+        assert cv2.imread(str(ds / f"stats_{key}.png")) is not None
+    assert sum(stats["elements"]["counts"].values()) == sum(sum((r[2] or {}).values()) for r in rows.values() if r[0] == "accepted")
     # a damaged output (a crash mid-way through an outside tool, a disk error) is rebuilt
     for cid in accepted:
         png = ds / "clips" / cid / "pixelmap.png"
@@ -94,9 +106,15 @@ def test_interrupted_batch_equals_uninterrupted(source, tmp_path):
     assert _rows(ds) == _rows(ref)
     for cid, r in _rows(ref).items():
         if r[0] == "accepted":
-            for f in ("pixelmap.png", "pixelmap_source.png", "trajectory.json"):
-                assert (ds / "clips" / cid / f).read_bytes() == (ref / "clips" / cid / f).read_bytes() or f.endswith(".json")
-    assert not list(ds.rglob("*.tmp*"))  or all(".tmp" in p.name for p in ds.rglob("*.tmp*"))
+            for f in ("pixelmap.png", "pixelmap_source.png"):
+                assert (ds / "clips" / cid / f).read_bytes() == (ref / "clips" / cid / f).read_bytes()
+            # the results are equal (provenance and timing fields aside)
+            for f, keys in (("trajectory.json", ("frames", "geo_origin")), ("elements.json", ("elements",)),
+                            ("calibration.json", ("yaw", "pitch", "camera_height", "key_frames", "hood_v"))):
+                a, b = (json.loads((d / "clips" / cid / f).read_text()) for d in (ds, ref))
+                assert {k: a[k] for k in keys} == {k: b[k] for k in keys}
+    # temporary files of the killed runs were cleaned up by the rerun
+    assert not [p for p in (ds / "clips").rglob(".*.tmp*")]
 
 
 def test_split_and_training_clips():
