@@ -103,6 +103,8 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--noise", default="0,0.1,0.5")
+    ap.add_argument("--class-weight", default="1,3,3,3",
+                    help="fusion cross-entropy class weights (as the frontend's; the paper uses none)")
     ap.add_argument("--skip-train", action="store_true", help="only Overwrite and Maxpool (no NeMO) in the benchmark")
     args = ap.parse_args()
     if args.full:
@@ -134,7 +136,8 @@ def main() -> int:
     extra = []
     if not args.skip_train:
         sh("train", ds, "--stage", "frontend", "--minutes", args.frontend_minutes, "--threads", 1, "--quiet")
-        sh("train", ds, "--stage", "fusion", "--minutes", args.fusion_minutes, "--threads", 1, "--quiet")
+        sh("train", ds, "--stage", "fusion", "--minutes", args.fusion_minutes, "--threads", 1,
+           "--class-weight", args.class_weight, "--quiet")
         methods += ",nemo"
         extra = ["--checkpoint", ds / "checkpoints" / "fusion.pt"]
     else:

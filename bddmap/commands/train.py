@@ -29,7 +29,22 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0): same seed, same run")
     p.add_argument("--batch-size", type=positive_int, metavar="B", help="frames (frontend, default 8) or clips (fusion, default 1)")
     p.add_argument("--threads", type=positive_int, metavar="N", help="torch CPU threads (default: torch's choice; on a busy machine 1 can be several times faster)")
+    p.add_argument("--class-weight", type=_weights, metavar="W0,W1,W2,W3",
+                   help="fusion: cross-entropy weights of background, divider, ped_crossing, boundary "
+                        "(default: none, as the paper; the frontend always uses 1,3,3,3)")
     add_quiet(p)
+
+
+def _weights(text: str) -> tuple[float, ...]:
+    import argparse
+
+    try:
+        w = tuple(float(t) for t in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"four comma-separated numbers expected, got {text!r}") from None
+    if len(w) != 4 or any(not (x > 0) for x in w):
+        raise argparse.ArgumentTypeError(f"four positive weights expected, got {text!r}")
+    return w
 
 
 def run(args) -> int:
@@ -38,14 +53,14 @@ def run(args) -> int:
 
     T.threads(args.threads)
     if args.stage == "frontend":
-        if args.ablation or args.frontend:
-            raise InputError("--ablation and --frontend belong to --stage fusion", args.dataset)
+        if args.ablation or args.frontend or args.class_weight:
+            raise InputError("--ablation, --frontend and --class-weight belong to --stage fusion", args.dataset)
         res = T.train_frontend(args.dataset, args.out, preset=args.preset, epochs=args.epochs, minutes=args.minutes,
                                seed=args.seed, batch_size=args.batch_size or 8, quiet=args.quiet)
     else:
         frontend = args.frontend or args.dataset / "checkpoints" / "frontend.pt"
         res = T.train_fusion(args.dataset, frontend, args.out, preset=args.preset, ablation=args.ablation,
                              epochs=args.epochs, minutes=args.minutes, seed=args.seed, batch_size=args.batch_size or 1,
-                             quiet=args.quiet)
+                             quiet=args.quiet, class_weight=args.class_weight)
     print(res.summary())
     return 0
