@@ -7,7 +7,6 @@ A rejection is a result (recorded in ``clip.json``), not an exception.
 
 from __future__ import annotations
 
-import importlib
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,20 +37,10 @@ class ClipResult:
     pixelmap: dict | None = None
 
 
-def _elements_stage():
-    """The pre-annotation stage, when this build has it (bddmap/elements.py)."""
-    try:
-        return importlib.import_module("bddmap.elements")
-    except ModuleNotFoundError as e:
-        if e.name != "bddmap.elements":
-            raise
-        return None
-
-
 def process_clip(video, info=None, clip_dir=None, config: PipelineConfig = PipelineConfig(),
                  force: bool = False, quiet: bool = True) -> ClipResult:
     """Run every stage on one clip; returns its status (InputError propagates)."""
-    from . import calibration, pixelmap, trajectory
+    from . import calibration, elements, pixelmap, trajectory
     from .ingest import ingest
 
     t0 = time.perf_counter()
@@ -65,18 +54,16 @@ def process_clip(video, info=None, clip_dir=None, config: PipelineConfig = Pipel
         res.stages["trajectory"] = "skipped" if r.skipped else "done"
         r = calibration.run_stage(clip, config.calibration, lanes_path=config.lanes_path, force=force, quiet=quiet)
         res.stages["calibration"] = "skipped" if r.skipped else "done"
-        elements = _elements_stage()
         # when the pixel map is rebuilt, the elements stage takes its frames from the same
         # decoding pass (the video is decoded once for both)
         shared = None
-        if elements is not None and (force or not pixelmap.is_up_to_date(clip, config.pixelmap)):
+        if force or not pixelmap.is_up_to_date(clip, config.pixelmap):
             shared = elements.SharedEvidence()
         r = pixelmap.run_stage(clip, config.pixelmap, force=force, quiet=quiet, frame_consumer=shared)
         res.stages["pixelmap"] = "skipped" if r.skipped else "done"
         res.pixelmap = r.meta
-        if elements is not None:
-            r = elements.run_stage(clip, force=force or shared is not None, quiet=quiet, evidence=shared)
-            res.stages["elements"] = "skipped" if r.skipped else "done"
+        r = elements.run_stage(clip, force=force or shared is not None, quiet=quiet, evidence=shared)
+        res.stages["elements"] = "skipped" if r.skipped else "done"
     except RejectedClip as rej:
         res.status, res.reason, res.message = "rejected", rej.reason, rej.message
     res.seconds = time.perf_counter() - t0
