@@ -98,17 +98,10 @@ def copy_clip(src: Path, dst: Path) -> ClipDir:
 
 def use_true_calibration(clip: ClipDir, root: Path, cid: str) -> int:
     """Replace the clip's calibration.json by the synthetic truth camera; returns the true hood rows."""
-    from bddmap.calibration import Calibration
+    from bddmap.elements_eval import truth_calibration
 
+    cal = truth_calibration(root / "truth" / cid / "camera.json")
     C = json.loads((root / "truth" / cid / "camera.json").read_text())
-    cal = Calibration(
-        width=int(C["width"]), height_px=int(C["height"]), focal=float(C["focal"]), yaw=float(C["yaw"]),
-        pitch=float(C["pitch"]), roll=float(C["roll"]), camera_height=float(C["camera_height"]),
-        spread={"yaw_deg": 0.0, "pitch_deg": 0.0, "n_key_frames": 0, "n_inliers": 0},
-        residuals={"parallel_deg_median": 0.0, "axis_deg_median": 0.0},
-        method={"name": "lane_bev_parallel", "lanes": "builtin", "height_source": "user", "focal_source": "user",
-                "description": "synthetic truth (scripts/bench_refine.py --true-calibration)"},
-    )
     clip.save_json("calibration", cal.to_json(cid))
     return int(C["hood_rows"])
 

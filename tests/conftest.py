@@ -208,8 +208,8 @@ def truth_clip_dir(synth, clip_root, hood_margin: int = 4, elements: bool = True
     import json
 
     from bddmap.annotation import Annotation, load_annotation, save_annotation
-    from bddmap.calibration import Calibration
     from bddmap.clipdir import ClipDir
+    from bddmap.elements_eval import truth_calibration
     from bddmap.geometry import GeoOrigin
     from bddmap.ingest import ingest
     from bddmap.pixelmap import PixelmapConfig, run_stage
@@ -231,14 +231,7 @@ def truth_clip_dir(synth, clip_root, hood_margin: int = 4, elements: bool = True
                 "source": "synthetic truth (tests/conftest.py truth_clip_dir)"},
     )
     clip.save_json("trajectory", traj.to_json(P["clip_id"]), indent=None)
-    cal = Calibration(
-        width=int(C["width"]), height_px=int(C["height"]), focal=float(C["focal"]), yaw=float(C["yaw"]),
-        pitch=float(C["pitch"]), roll=float(C["roll"]), camera_height=float(C["camera_height"]),
-        spread={"yaw_deg": 0.0, "pitch_deg": 0.0, "n_key_frames": 0, "n_inliers": 0},
-        residuals={"parallel_deg_median": 0.0, "axis_deg_median": 0.0},
-        method={"name": "lane_bev_parallel", "lanes": "builtin", "height_source": "user", "focal_source": "user",
-                "description": "synthetic truth (tests/conftest.py truth_clip_dir)"},
-    )
+    cal = truth_calibration(synth.camera)
     clip.save_json("calibration", cal.to_json(P["clip_id"]))
     run_stage(clip, PixelmapConfig(hood_rows=int(C["hood_rows"]) + hood_margin), force=True)
     if elements:
