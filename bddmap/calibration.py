@@ -231,11 +231,56 @@ def solve_key_frame(l_left, l_right, K, max_rounds: int = 20, tol: float = 1e-12
     return yaw, pitch, max_rounds
 
 
+def brent_root(f, a: float, b: float, xtol: float = 1e-15, rtol: float = 1e-15, maxiter: int = 200) -> float:
+    """A root of ``f`` in [a, b] (``f(a)``, ``f(b)`` of opposite signs) by Brent's method
+    (Brent 1973; the algorithm of ``scipy.optimize.brentq``, without scipy.optimize's
+    0.3 s import, which build-pixelmap would pay once per clip).
+
+    >>> round(brent_root(lambda x: x * x - 2.0, 0.0, 2.0), 12)
+    1.414213562373
+    """
+    fa, fb = f(a), f(b)
+    if fa == 0.0:
+        return a
+    if fb == 0.0:
+        return b
+    if (fa > 0) == (fb > 0):
+        raise ValueError("f(a) and f(b) must have opposite signs")
+    pre, fpre, cur, fcur = a, fa, b, fb
+    blk = fblk = spre = scur = 0.0
+    for _ in range(maxiter):
+        if fpre != 0 and fcur != 0 and (fpre > 0) != (fcur > 0):
+            blk, fblk = pre, fpre
+            spre = scur = cur - pre
+        if abs(fblk) < abs(fcur):
+            pre, cur, blk = cur, blk, cur
+            fpre, fcur, fblk = fcur, fblk, fcur
+        delta = (xtol + rtol * abs(cur)) / 2
+        sbis = (blk - cur) / 2
+        if fcur == 0 or abs(sbis) < delta:
+            return cur
+        if abs(spre) > delta and abs(fcur) < abs(fpre):
+            if pre == blk:  # secant
+                stry = -fcur * (cur - pre) / (fcur - fpre)
+            else:  # inverse quadratic interpolation
+                dpre = (fpre - fcur) / (pre - cur)
+                dblk = (fblk - fcur) / (blk - cur)
+                stry = -fcur * (fblk * dblk - fpre * dpre) / (dblk * dpre * (fblk - fpre))
+            if 2 * abs(stry) < min(abs(spre), 3 * abs(sbis) - delta):
+                spre, scur = scur, stry  # accept the interpolation
+            else:
+                spre, scur = sbis, sbis  # bisect
+        else:
+            spre, scur = sbis, sbis
+        pre, fpre = cur, fcur
+        cur += scur if abs(scur) > delta else (delta if sbis > 0 else -delta)
+        fcur = f(cur)
+    return cur
+
+
 def _root_near(fn, x0: float, step: float, max_steps: int) -> float:
     """The root of ``fn`` nearest to ``x0``: scan outwards in ``step``s for a sign change,
     then Brent's method; a sign change that is a jump (not a root) is skipped."""
-    from scipy.optimize import brentq
-
     f0 = fn(x0)
     if f0 == 0.0:
         return x0
@@ -250,7 +295,7 @@ def _root_near(fn, x0: float, step: float, max_steps: int) -> float:
                 return x
             if np.sign(fx) != np.sign(fp):
                 lo, hi = min(x, xp), max(x, xp)
-                root = brentq(fn, lo, hi, xtol=1e-15, rtol=1e-15)
+                root = brent_root(fn, lo, hi)
                 if abs(fn(root)) < 1e-7:
                     return root
     raise ValueError("no pitch makes the two lines parallel")

@@ -39,7 +39,10 @@ def _available():
                 raise
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The CLI parser; ``only``: the command being run, the only one whose options are
+    built (the others' modules are still imported for their help line, but their
+    option defaults, which may import heavy modules, are not)."""
     parser = argparse.ArgumentParser(
         prog="bddmap",
         description="BEV road-map datasets from dashcam clips, and the NeMO map-growing model.",
@@ -50,13 +53,24 @@ def build_parser() -> argparse.ArgumentParser:
     for name, module in _available():
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors")
-        module.add_arguments(p)
+        if only is None or only == name:
+            module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser
 
 
+def _command_of(argv: list[str]) -> str | None:
+    """The subcommand named in ``argv`` (the first word that is not an option)."""
+    names = {name for name, _ in COMMANDS}
+    for a in argv:
+        if not a.startswith("-"):
+            return a if a in names else None
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(only=_command_of(argv))
     args = parser.parse_args(argv)
     debug = getattr(args, "debug", False)
     try:

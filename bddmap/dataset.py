@@ -16,6 +16,12 @@ is rewritten atomically after each clip, so killing the batch at any moment and
 rerunning gives the same dataset as an uninterrupted run.  One bad clip never
 stops the batch: an input error or a crash of its worker is recorded as that
 clip's status ("failed") and the batch goes on.
+
+Executors: ``LocalExecutor`` (a process pool on this machine, the default) and
+``bddmap.dataset_ray.RayExecutor`` (Ray, the optional extra ``bddmap[ray]``: a
+local Ray instance or a cluster).  Both have ``map_unordered(fn, items)``
+yielding ``(item, fn(*item))`` as the tasks finish, and both turn a task whose
+worker died into a ``failed_row(item, "worker_died", ...)``.
 """
 
 from __future__ import annotations
@@ -154,14 +160,21 @@ class LocalExecutor:
             pending = unfinished
 
 
+def failed_row(item, reason: str, message: str) -> dict:
+    """The index row of a clip whose task never returned one (its worker died): every
+    executor reports such a clip with this row, so the batch goes on."""
+    pair = item[0]
+    return {"clip_id": pair.clip_id, "video": str(pair.video), "info": str(pair.info) if pair.info else None,
+            "status": "failed", "reason": reason, "message": message}
+
+
 def _run_isolated(fn, it):
     ctx = mp.get_context("spawn")
     with cf.ProcessPoolExecutor(1, mp_context=ctx, initializer=_worker_init) as pool:
         try:
             return pool.submit(fn, *it).result()
         except cf.process.BrokenProcessPool:
-            return {"clip_id": it[0].clip_id, "video": str(it[0].video), "status": "failed", "reason": "worker_died",
-                    "message": "the worker process died (killed or out of memory)"}
+            return failed_row(it, "worker_died", "the worker process died (killed or out of memory)")
 
 
 # --------------------------------------------------------------------------- splits

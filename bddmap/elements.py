@@ -151,21 +151,32 @@ class EvidencePass:
         self.frames_seen = 0
         self.seconds = 0.0
 
-    def __call__(self, index: int, frame: np.ndarray) -> bool:
-        """Add one frame; returns whether it was used."""
+    def footprint(self, width: int, height: int):
+        """The IPM footprint of the detector for frames of ``width`` x ``height``."""
         from .pixelmap import PixelmapConfig, ipm_footprint
 
+        if self.fp is None:
+            cfg = self.cfg
+            pcfg = PixelmapConfig(resolution=cfg.det_resolution, max_range=cfg.max_range, max_lateral=cfg.max_lateral,
+                                  min_range=cfg.min_range, horizon_margin_deg=cfg.horizon_margin_deg)
+            try:
+                self.fp = ipm_footprint(self.K, self.cam_from_ego, width, height, self.hood_rows, pcfg)
+            except ValueError as e:  # a camera that sees no ground within range
+                raise BddmapError(f"elements: {e}") from None
+        return self.fp
+
+    def rows(self, width: int, height: int) -> tuple[int, int]:
+        """Image rows (first, last + 1) the detector reads."""
+        fp = self.footprint(width, height)
+        return fp.v0, fp.v1 + 1
+
+    def __call__(self, index: int, frame: np.ndarray) -> bool:
+        """Add one frame; returns whether it was used."""
         if self.used is not None and index not in self.used:
             return False
         t = time.perf_counter()
         cfg = self.cfg
-        if self.fp is None:
-            pcfg = PixelmapConfig(resolution=cfg.det_resolution, max_range=cfg.max_range, max_lateral=cfg.max_lateral,
-                                  min_range=cfg.min_range, horizon_margin_deg=cfg.horizon_margin_deg)
-            try:
-                self.fp = ipm_footprint(self.K, self.cam_from_ego, frame.shape[1], frame.shape[0], self.hood_rows, pcfg)
-            except ValueError as e:  # a camera that sees no ground within range
-                raise BddmapError(f"elements: {e}") from None
+        self.footprint(frame.shape[1], frame.shape[0])
         ev = detect_frame(frame, self.poses[index], self.fp, cfg)
         if ev is not None:
             self.grid.add(ev)
@@ -182,6 +193,8 @@ class SharedEvidence:
     def __init__(self, config: ElementsConfig = ElementsConfig()):
         self.config = config.check()
         self.evidence: EvidencePass | None = None
+        self._thread = None
+        self._outcome: list = []
 
     def start(self, poses: np.ndarray, K, cam_from_ego, hood_rows: int, frame_count: int) -> None:
         used = _used_frames(poses[:frame_count], self.config.frame_step, self.config.min_move)
@@ -190,6 +203,39 @@ class SharedEvidence:
     def __call__(self, index: int, frame: np.ndarray) -> None:
         if self.evidence is not None:
             self.evidence(index, frame)
+
+    def rows(self, width: int, height: int) -> tuple[int, int] | None:
+        """Image rows (first, last + 1) this consumer reads (None before ``start``)."""
+        return None if self.evidence is None else self.evidence.rows(width, height)
+
+    def finish(self) -> None:
+        """The decoding pass is over: vectorize in a background thread (it overlaps with
+        the pixel map's PNG writing, which spends its time in zlib without the GIL)."""
+        import threading
+
+        if self.evidence is None or self._thread is not None:
+            return
+        ev = self.evidence
+
+        def work():
+            try:
+                self._outcome.append(_vectorized(ev.grid, ev.poses, self.config, ev.seconds))
+            except BaseException as e:  # re-raised by result()
+                self._outcome.append(e)
+
+        self._thread = threading.Thread(target=work, daemon=True)
+        self._thread.start()
+
+    def result(self) -> "ElementsResult":
+        """The vectorized elements of the evidence (waits for ``finish``'s thread)."""
+        if self._thread is None:
+            ev = self.evidence
+            return _vectorized(ev.grid, ev.poses, self.config, ev.seconds)
+        self._thread.join()
+        out = self._outcome[0]
+        if isinstance(out, BaseException):
+            raise out
+        return out
 
 
 def accumulate(frames, poses: np.ndarray, K, cam_from_ego, hood_rows: int, cfg: ElementsConfig = ElementsConfig(),
@@ -286,7 +332,7 @@ def run_stage(clip, config: ElementsConfig = ElementsConfig(), force: bool = Fal
     shared = (ev is not None and evidence.config == config.check() and ev.hood_rows == hood
               and ev.used == set(used) and np.array_equal(ev.poses[:n], poses[:n], equal_nan=True))
     if shared:
-        res = _vectorized(ev.grid, poses, config, ev.seconds)
+        res = evidence.result()
     else:
         bar = progress(total=len(used), desc="elements", quiet=quiet, unit="frame")
 

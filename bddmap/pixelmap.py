@@ -17,6 +17,22 @@ Per frame i, one homography maps the image to the grid:
 Only the near ground is used: rows below the horizon (with a margin), ground
 points within ``max_range`` ahead and ``max_lateral`` to each side, and never
 the ego hood band at the bottom of the frame.
+
+How the stage is fast (``run_stage``; figures from ``scripts/bench_pixelmap.py``):
+
+1. **Ownership first** (``plan_ownership``): before any image is read, the frames'
+   footprints claim map pixels from the newest frame to the oldest, which fills the
+   source map exactly as "newest overwrites" would, and leaves each frame the exact
+   list of pixels it owns (:class:`Owned`; a moving car's frame owns a thin band).
+2. **Decode only what is used** (``VideoReader.iter_bands``): PyAV decodes in a
+   background thread, started before the planning so both overlap; only the image
+   rows of the footprint (and of the elements detector, when it shares the pass)
+   are converted to BGR.
+3. **Sample only owned pixels** (``sample_owned``): one ``cv2.remap`` per frame at
+   the owned pixels, the same homography and bilinear sampling as
+   ``cv2.warpPerspective`` of the footprint would use.
+4. The elements detector consumes the same frames; its vectorisation runs in a
+   thread while the PNGs are streamed out (zlib releases the GIL).
 """
 
 from __future__ import annotations
@@ -51,6 +67,30 @@ class PixelmapConfig:
 
 
 # --------------------------------------------------------------------------- mosaic
+@dataclass(frozen=True)
+class Owned:
+    """The pixels one frame owns in a :class:`TiledMosaic`: per tile, flat indices into it."""
+
+    keys: tuple  # tile keys (tile row, tile col)
+    flats: tuple  # int32 arrays: row_in_tile * tile + col_in_tile
+    tile: int
+
+    def __len__(self) -> int:
+        return int(sum(len(f) for f in self.flats))
+
+    def grid_rc(self) -> tuple[np.ndarray, np.ndarray]:
+        """Global grid (rows, cols) of every owned pixel, in order."""
+        T = self.tile
+        rows = np.concatenate([tr * T + f // T for (tr, _), f in zip(self.keys, self.flats)])
+        cols = np.concatenate([tc * T + f % T for (_, tc), f in zip(self.keys, self.flats)])
+        return rows, cols
+
+    def box(self) -> tuple[int, int, int, int]:
+        """Bounding box (r_lo, r_hi, c_lo, c_hi), inclusive."""
+        rows, cols = self.grid_rc()
+        return int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
+
+
 class TiledMosaic:
     """A sparse BGR + source-index raster on the global grid of resolution ``r``.
 
@@ -78,7 +118,7 @@ class TiledMosaic:
 
     def _blocks(self, r_lo: int, r_hi: int, c_lo: int, c_hi: int, row0: int, col0: int, create: bool):
         """Tile overlaps of grid rows [r_lo, r_hi] x cols [c_lo, c_hi] (inclusive):
-        yields (tile or None, tile slices, patch slices) for a patch placed at (row0, col0)."""
+        yields (tile key, tile or None, tile slices, patch slices) for a patch placed at (row0, col0)."""
         T = self.tile
         for tr in range(r_lo // T, r_hi // T + 1):
             for tc in range(c_lo // T, c_hi // T + 1):
@@ -87,7 +127,7 @@ class TiledMosaic:
                 ts = (slice(gr0 - tr * T, gr1 - tr * T + 1), slice(gc0 - tc * T, gc1 - tc * T + 1))
                 ps = (slice(gr0 - row0, gr1 - row0 + 1), slice(gc0 - col0, gc1 - col0 + 1))
                 t = self._tile((tr, tc)) if create else self.tiles.get((tr, tc))
-                yield t, ts, ps
+                yield (tr, tc), t, ts, ps
 
     def _grow(self, r_lo, r_hi, c_lo, c_hi):
         e = self.extent
@@ -110,7 +150,7 @@ class TiledMosaic:
         if box is None:
             return 0
         n = 0
-        for (img, src), ts, ps in self._blocks(*box, row0, col0, create=True):
+        for _, (img, src), ts, ps in self._blocks(*box, row0, col0, create=True):
             m = valid[ps]
             # OpenCV's masked copy and np.putmask are ~8x faster than boolean indexing
             cv2.copyTo(patch[ps], m.view(np.uint8), img[ts])
@@ -120,46 +160,54 @@ class TiledMosaic:
         self.frames_written += 1
         return n
 
-    def claim(self, valid: np.ndarray, row0: int, col0: int, index: int):
+    def claim(self, valid: np.ndarray, row0: int, col0: int, index: int) -> "Owned | None":
         """Give frame ``index`` the pixels of ``valid`` that no frame owns yet (source map only).
 
-        Returns the bounding box (r_lo, r_hi, c_lo, c_hi) of what it got, or None.  Claiming
-        frames from the newest to the oldest gives each pixel to the newest frame that sees it.
+        Returns exactly the pixels it got (:class:`Owned`), or None.  Claiming frames from
+        the newest to the oldest gives each pixel to the newest frame that sees it.
         """
         if index >= SOURCE_NONE:
             raise ValueError(f"frame index {index} does not fit uint16 source map")
         box = self._bbox(valid, row0, col0)
         if box is None:
             return None
-        got = None
-        for (img, src), ts, ps in self._blocks(*box, row0, col0, create=True):
-            m = valid[ps] & (src[ts] == SOURCE_NONE)
-            if m.any():
-                np.putmask(src[ts], m, index)
-                b = self._bbox(m, ps[0].start + row0, ps[1].start + col0)
-                got = b if got is None else (min(got[0], b[0]), max(got[1], b[1]), min(got[2], b[2]), max(got[3], b[3]))
-        if got is not None:
-            self._grow(*got)
-        return got
+        T = self.tile
+        keys, flats = [], []
+        lo_r = lo_c = 1 << 60
+        hi_r = hi_c = -(1 << 60)
+        for key, (img, src), ts, ps in self._blocks(*box, row0, col0, create=True):
+            sub = src[ts]
+            m = valid[ps] & (sub == SOURCE_NONE)
+            f = np.flatnonzero(m)  # ~10x faster than a 2-D np.nonzero
+            if len(f):
+                w = m.shape[1]
+                rr, cc = f // w, f % w
+                sub[rr, cc] = index
+                keys.append(key)
+                flats.append(((rr + ts[0].start) * T + (cc + ts[1].start)).astype(np.int32))
+                gr, gc = key[0] * T + ts[0].start, key[1] * T + ts[1].start
+                lo_r, hi_r = min(lo_r, gr + int(rr[0])), max(hi_r, gr + int(rr[-1]))
+                lo_c, hi_c = min(lo_c, gc + int(cc.min())), max(hi_c, gc + int(cc.max()))
+        if not keys:
+            return None
+        self._grow(lo_r, hi_r, lo_c, hi_c)
+        return Owned(tuple(keys), tuple(flats), T)
 
-    def paint(self, patch: np.ndarray, row0: int, col0: int, index: int, release: bool = False) -> int:
-        """Write ``patch`` where the source map says ``index`` (``release``: give those pixels back
-        to no frame instead, for a claimed frame that never arrived)."""
-        h, w = patch.shape[:2]
-        n = 0
-        for t, ts, ps in self._blocks(row0, row0 + h - 1, col0, col0 + w - 1, row0, col0, create=False):
-            if t is None:
-                continue
-            img, src = t
-            m = src[ts] == index
-            if release:
-                np.putmask(src[ts], m, SOURCE_NONE)
-                continue
-            cv2.copyTo(patch[ps], m.view(np.uint8), img[ts])
-            n += int(np.count_nonzero(m))
-        if n:
+    def paint_owned(self, owned: "Owned", values: np.ndarray) -> int:
+        """Write ``values`` (n, 3) uint8, one per pixel of ``owned`` in its order."""
+        off = 0
+        for key, flat in zip(owned.keys, owned.flats):
+            img = self.tiles[key][0].reshape(-1, 3)
+            img[flat] = values[off : off + len(flat)]
+            off += len(flat)
+        if off:
             self.frames_written += 1
-        return n
+        return off
+
+    def release(self, owned: "Owned") -> None:
+        """Give the pixels of ``owned`` back to no frame (a claimed frame that never arrived)."""
+        for key, flat in zip(owned.keys, owned.flats):
+            self.tiles[key][1].reshape(-1)[flat] = SOURCE_NONE
 
     def grid(self) -> PixelmapGrid:
         """The written extent as a PixelmapGrid (world_from_pixelmap of the output files)."""
@@ -255,31 +303,64 @@ def warp_frame(frame: np.ndarray, pose, fp: IpmFootprint, grid_from_world: np.nd
 
 
 # --------------------------------------------------------------------------- driver
-def _prefetch(frames: Iterable, depth: int = 8) -> Iterator:
-    """Decode in a background thread (OpenCV releases the GIL) so decode and warp overlap."""
-    q: queue.Queue = queue.Queue(maxsize=depth)
-    done = object()
-    err: list[BaseException] = []
+class _Prefetch:
+    """Iterate ``frames`` in a background thread, started at once, so decoding overlaps
+    with whatever the caller does next (planning, then warping; the decoders release
+    the GIL).  ``close()`` stops the thread early; errors are re-raised in the consumer."""
 
-    def work():
+    _DONE = object()
+
+    def __init__(self, frames: Iterable, depth: int = 48):
+        self._q: queue.Queue = queue.Queue(maxsize=depth)
+        self._stop = threading.Event()
+        self._err: list[BaseException] = []
+        self._t = threading.Thread(target=self._work, args=(frames,), daemon=True)
+        self._t.start()
+
+    def _work(self, frames) -> None:
         try:
             for item in frames:
-                q.put(item)
+                while not self._stop.is_set():
+                    try:
+                        self._q.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if self._stop.is_set():
+                    return
         except BaseException as e:  # re-raised in the consumer
-            err.append(e)
+            self._err.append(e)
         finally:
-            q.put(done)
+            close = getattr(frames, "close", None)
+            if close is not None:
+                close()
+            self._q.put(self._DONE)
 
-    t = threading.Thread(target=work, daemon=True)
-    t.start()
-    while True:
-        item = q.get()
-        if item is done:
-            break
-        yield item
-    t.join()
-    if err:
-        raise err[0]
+    def __iter__(self) -> Iterator:
+        try:
+            while True:
+                item = self._q.get()
+                if item is self._DONE:
+                    break
+                yield item
+        finally:
+            self.close()
+        if self._err:
+            raise self._err[0]
+
+    def close(self) -> None:
+        self._stop.set()
+        while self._t.is_alive():
+            try:  # unblock a producer waiting on a full queue
+                self._q.get(timeout=0.05)
+            except queue.Empty:
+                pass
+        self._t.join()
+
+
+def _prefetch(frames: Iterable, depth: int = 48) -> Iterator:
+    """Decode in a background thread so decode and warp overlap (see :class:`_Prefetch`)."""
+    return iter(_Prefetch(frames, depth))
 
 
 def _footprint_in_grid(pose, fp: IpmFootprint, grid_from_world: np.ndarray):
@@ -290,7 +371,7 @@ def _footprint_in_grid(pose, fp: IpmFootprint, grid_from_world: np.ndarray):
     c1, r1 = np.ceil(poly_g.max(axis=0)).astype(int)
     valid = np.zeros((r1 - r0 + 1, c1 - c0 + 1), np.uint8)
     cv2.fillPoly(valid, [np.round((poly_g - [c0, r0]) * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
-    return grid_from_ego, valid.astype(bool), int(r0), int(c0)
+    return grid_from_ego, valid.view(bool), int(r0), int(c0)
 
 
 def warp_region(frame: np.ndarray, grid_from_ego: np.ndarray, fp: IpmFootprint, box) -> tuple[np.ndarray, int, int]:
@@ -304,25 +385,53 @@ def warp_region(frame: np.ndarray, grid_from_ego: np.ndarray, fp: IpmFootprint, 
     return patch, r_lo, c_lo
 
 
-def plan_ownership(mosaic: TiledMosaic, poses: np.ndarray, indices, fp: IpmFootprint) -> dict[int, tuple]:
+def plan_ownership(mosaic: TiledMosaic, poses: np.ndarray, indices, fp: IpmFootprint) -> dict[int, Owned]:
     """Which frame writes which pixel, before any image is read.
 
     The newest frame that sees a pixel writes it (paper: "pixels are overwritten by the
     most recent frame"), so claiming footprints from the newest frame to the oldest
     fills the source map exactly as overwriting in time order would.  Returns
-    {frame index: bounding box of its pixels}; a moving car leaves each frame only a
-    thin band, so the image pass then warps a small fraction of every footprint.
+    {frame index: the pixels it owns}; a moving car leaves each frame only a thin band
+    (and slivers along the footprint's sides), so the image pass then samples a small
+    fraction of every footprint.
     """
     G = mosaic.grid_from_world()
-    boxes = {}
+    owned = {}
     for i in sorted(indices, reverse=True):
         if not np.all(np.isfinite(poses[i])):
             continue
         _, valid, r0, c0 = _footprint_in_grid(poses[i], fp, G)
-        box = mosaic.claim(valid, r0, c0, i)
-        if box is not None:
-            boxes[i] = box
-    return boxes
+        got = mosaic.claim(valid, r0, c0, i)
+        if got is not None:
+            owned[i] = got
+    return owned
+
+
+#: remap's maps are laid out in rows of this many pixels (OpenCV caps each side below 32767)
+_REMAP_ROW = 4096
+
+
+def sample_owned(frame: np.ndarray, grid_from_ego: np.ndarray, fp: IpmFootprint, owned: Owned) -> np.ndarray:
+    """The frame's colour (n, 3) at every pixel of ``owned``: the same homography and
+    bilinear sampling as ``warp_region`` (rows ``fp.v0..fp.v1``, border replicated),
+    evaluated only where the frame owns the map."""
+    rows, cols = owned.grid_rc()
+    shift_crop = np.array([[1.0, 0, 0], [0, 1.0, fp.v0], [0, 0, 1.0]])
+    crop_from_grid = np.linalg.inv(grid_from_ego @ fp.ego_from_image @ shift_crop)
+    n = len(rows)
+    pad = -n % _REMAP_ROW
+    h = crop_from_grid
+    x, y = cols.astype(np.float64), rows.astype(np.float64)
+    w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+    mx = np.empty(n + pad, np.float32)
+    my = np.zeros(n + pad, np.float32)
+    mx[n:] = 0
+    mx[:n] = (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / w
+    my[:n] = (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / w
+    shape = (-1, min(_REMAP_ROW, n + pad))
+    out = cv2.remap(frame[fp.v0 : fp.v1 + 1], mx.reshape(shape), my.reshape(shape), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(-1, 3)[:n]
 
 
 def build_mosaic(
@@ -336,6 +445,7 @@ def build_mosaic(
     prefetch: bool = True,
     indices=None,
     image_size: tuple[int, int] | None = None,
+    consume: Callable[[int, np.ndarray], None] | None = None,
 ) -> TiledMosaic:
     """IPM every (index, frame) onto a TiledMosaic; the newest frame that sees a pixel wins.
 
@@ -343,7 +453,9 @@ def build_mosaic(
     ``indices``: the frame indices ``frames`` will yield (default
     ``range(0, N, cfg.frame_step)``); ``image_size`` (W, H) of the frames (default: from
     the principal point of K, which bddmap puts at the image centre).  Ownership is
-    planned first (``plan_ownership``); each frame then warps only the pixels it owns.
+    planned first (``plan_ownership``); each frame then samples only the pixels it owns.
+    Only rows ``fp.v0..fp.v1`` of ``ipm_footprint`` are read.  ``consume(index, frame)``
+    sees every frame (in this thread, while the next ones decode).
     """
     if indices is None:
         indices = range(0, len(poses), cfg.frame_step)
@@ -352,23 +464,28 @@ def build_mosaic(
     mosaic = TiledMosaic(cfg.resolution, cfg.tile)
     G = mosaic.grid_from_world()
     fp = ipm_footprint(K, cam_from_ego, image_size[0], image_size[1], hood_rows, cfg)
-    boxes = plan_ownership(mosaic, poses, indices, fp)
+    pre = _Prefetch(frames) if prefetch else None  # decoding starts while ownership is planned
+    try:
+        owned = plan_ownership(mosaic, poses, indices, fp)
+    except BaseException:
+        if pre is not None:
+            pre.close()
+        raise
     seen = set()
-    it = _prefetch(frames) if prefetch else iter(frames)
-    for index, frame in it:
-        box = boxes.get(index)
-        if box is not None:
+    for index, frame in (pre if pre is not None else frames):
+        got = owned.get(index)
+        if got is not None:
             if frame.shape[1::-1] != tuple(image_size):
                 raise ValueError(f"frame {index} is {frame.shape[1]}x{frame.shape[0]}, expected {image_size}")
             grid_from_ego = G @ world_from_ego(np.asarray(poses[index], dtype=float))
-            patch, r0, c0 = warp_region(frame, grid_from_ego, fp, box)
-            mosaic.paint(patch, r0, c0, index)
+            mosaic.paint_owned(got, sample_owned(frame, grid_from_ego, fp, got))
             seen.add(index)
+        if consume is not None:
+            consume(index, frame)
         if on_frame is not None:
             on_frame(index)
-    for index in set(boxes) - seen:  # planned but never delivered (a video shorter than its trajectory)
-        r_lo, r_hi, c_lo, c_hi = boxes[index]
-        mosaic.paint(np.zeros((r_hi - r_lo + 1, c_hi - c_lo + 1, 3), np.uint8), r_lo, c_lo, index, release=True)
+    for index in set(owned) - seen:  # planned but never delivered (a video shorter than its trajectory)
+        mosaic.release(owned[index])
     return mosaic
 
 
@@ -480,19 +597,20 @@ def run_stage(clip, config: PixelmapConfig = PixelmapConfig(), force: bool = Fal
     # frames the car stood still at add nothing but overwrite with the same view: keep them
     # (the newest frame wins, as the paper does) but never beyond the trajectory.
     bar = progress(total=(n + config.frame_step - 1) // config.frame_step, desc="pixelmap", quiet=quiet, unit="frame")
+    W, H = int(manifest["width"]), int(manifest["height"])
+    fp = ipm_footprint(cal.K, cal.camera_from_ego, W, H, hood, config)
+    rows = [fp.v0, fp.v1 + 1]
     if frame_consumer is not None:
         frame_consumer.start(poses, cal.K, cal.camera_from_ego, hood, n)
-
-    def frames(v):
-        for i, f in v.iter_frames(0, n, config.frame_step):
-            if frame_consumer is not None:
-                frame_consumer(i, f)
-            yield i, f
-
-    with VideoReader(video, frame_count=n) as v:
-        mosaic = build_mosaic(frames(v), poses, cal.K, cal.camera_from_ego, hood, config,
-                              on_frame=lambda i: bar.update(1))
+        want = frame_consumer.rows(W, H) if hasattr(frame_consumer, "rows") else (0, H)
+        if want is not None:
+            rows = [min(rows[0], want[0]), max(rows[1], want[1])]
+    with VideoReader(video, frame_count=n) as v:  # only the rows below the horizon are converted
+        mosaic = build_mosaic(v.iter_bands(tuple(rows), 0, n, config.frame_step), poses, cal.K, cal.camera_from_ego,
+                              hood, config, on_frame=lambda i: bar.update(1), image_size=(W, H), consume=frame_consumer)
     bar.close()
+    if frame_consumer is not None and hasattr(frame_consumer, "finish"):
+        frame_consumer.finish()  # e.g. the elements vectorize while the PNGs are written
     if mosaic.extent is None:
         from .errors import InputError
 

@@ -316,8 +316,6 @@ def smooth(
         dict with ``xy`` (N, 2), ``v`` (N, 2), ``xy_fix`` (M, 2) smoothed at the fixes,
         ``v_fix`` (M, 2) and ``n_outliers``.
     """
-    from scipy.interpolate import CubicHermiteSpline
-
     cfg = config
     grid = np.unique(np.concatenate([t_fix, t_out[:1], t_out[-1:]]))
     at = np.searchsorted(grid, t_fix)
@@ -362,9 +360,28 @@ def smooth(
         pos = np.repeat(xs[:, :2], t_out.size, axis=0)
         vel = np.repeat(xs[:, 2:], t_out.size, axis=0)
     else:
-        spline = CubicHermiteSpline(grid, xs[:, :2], xs[:, 2:], axis=0)
-        pos, vel = spline(t_out), spline(t_out, 1)
+        pos, vel = hermite(grid, xs[:, :2], xs[:, 2:], t_out)
     return {"xy": pos, "v": vel, "xy_fix": xs[at, :2], "v_fix": xs[at, 2:], "n_outliers": int(n_out)}
+
+
+def hermite(t: np.ndarray, p: np.ndarray, m: np.ndarray, t_out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic Hermite interpolation: values (N, D) and first derivatives (N, D) at ``t_out``
+    of the piecewise cubic through ``p`` (M, D) with slopes ``m`` (M, D) at knots ``t``
+    (M,), strictly increasing, M >= 2; the end pieces extrapolate (as
+    ``scipy.interpolate.CubicHermiteSpline``, without its import cost).
+
+    >>> hermite(np.array([0.0, 1.0]), np.array([[0.0], [1.0]]), np.array([[1.0], [1.0]]), np.array([0.5]))
+    (array([[0.5]]), array([[1.]]))
+    """
+    t, t_out = np.asarray(t, float), np.asarray(t_out, float)
+    k = np.clip(np.searchsorted(t, t_out, side="right") - 1, 0, len(t) - 2)
+    h = (t[k + 1] - t[k])[:, None]
+    s = (t_out - t[k])[:, None] / h
+    p0, p1, m0, m1 = p[k], p[k + 1], m[k] * h, m[k + 1] * h
+    s2, s3 = s * s, s * s * s
+    pos = (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * m0 + (3 * s2 - 2 * s3) * p1 + (s3 - s2) * m1
+    vel = ((6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * m0 + (6 * s - 6 * s2) * p1 + (3 * s2 - 2 * s) * m1) / h
+    return pos, vel
 
 
 def _yaw_from_velocity(v: np.ndarray, moving: np.ndarray, fallback: float) -> np.ndarray:

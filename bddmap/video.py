@@ -87,6 +87,7 @@ class VideoMeta:
     coded_width: int
     coded_height: int
     rotation: int
+    pix_fmt: str = ""  # the decoder's pixel format (e.g. "yuv420p")
 
     @property
     def width(self) -> int:
@@ -126,6 +127,7 @@ def probe(path: str | os.PathLike) -> VideoMeta:
                 raise InputError("video is corrupt: its first frame does not decode", path) from None
             ccw = first.rotation or 0
             coded_w, coded_h = first.width, first.height
+            pix_fmt = first.format.name
     except av.FFmpegError as e:
         raise InputError(f"not a readable video (truncated or corrupt?): {_ffmpeg_reason(e)}", path) from None
     if not fps > 0:
@@ -139,6 +141,7 @@ def probe(path: str | os.PathLike) -> VideoMeta:
         coded_width=int(coded_w),
         coded_height=int(coded_h),
         rotation=rotation_from_ccw(ccw),
+        pix_fmt=str(pix_fmt),
     )
 
 
@@ -205,6 +208,56 @@ def count_frames(path: str | os.PathLike, expected: int = 0, quiet: bool = True)
     finally:
         cap.release()
     return n
+
+
+#: pixel formats ``VideoReader.iter_bands`` converts itself (8-bit 4:2:0; "j" = full range)
+_BAND_PIX_FMTS = ("yuv420p", "yuvj420p")
+
+
+def _iter_bands_av(path: Path, band: tuple[int, int], start: int, stop: int, step: int, H: int, W: int):
+    """PyAV decode of frames ``range(start, stop, step)``, rows ``band`` converted (see ``iter_bands``)."""
+    import av
+    import cv2
+
+    r0, r1 = band
+    h = r1 - r0
+    lut = None
+    i = -1
+    try:
+        with av.open(str(path)) as c:
+            st = c.streams.video[0]
+            st.thread_type = "AUTO"
+            full_range = st.codec_context.pix_fmt == "yuvj420p" or st.codec_context.color_range == 2
+            if full_range:  # JPEG range -> video range, so OpenCV's conversion applies
+                lut_y = np.round(16 + np.arange(256) * 219 / 255).astype(np.uint8)
+                lut_c = np.round(128 + (np.arange(256) - 128) * 224 / 255).clip(0, 255).astype(np.uint8)
+                lut = (lut_y, lut_c)
+            buf = np.empty(h * W * 3 // 2, np.uint8)
+            ny, nc = h * W, h * W // 4
+            for i, fr in enumerate(c.decode(st)):
+                if i >= stop:
+                    break
+                if i < start or (i - start) % step:
+                    continue
+                if fr.width != W or fr.height != H:
+                    raise InputError(f"frame {i} is {fr.width}x{fr.height}, the video is {W}x{H}", path)
+                py, pu, pv = fr.planes
+                Y = np.frombuffer(py, np.uint8).reshape(-1, py.line_size)[r0:r1, :W]
+                U = np.frombuffer(pu, np.uint8).reshape(-1, pu.line_size)[r0 // 2 : r1 // 2, : W // 2]
+                V = np.frombuffer(pv, np.uint8).reshape(-1, pv.line_size)[r0 // 2 : r1 // 2, : W // 2]
+                buf[:ny].reshape(h, W)[:] = Y
+                buf[ny : ny + nc].reshape(h // 2, W // 2)[:] = U
+                buf[ny + nc :].reshape(h // 2, W // 2)[:] = V
+                if lut is not None:
+                    cv2.LUT(buf[:ny], lut[0], dst=buf[:ny])
+                    cv2.LUT(buf[ny:], lut[1], dst=buf[ny:])
+                frame = np.zeros((H, W, 3), np.uint8)
+                cv2.cvtColor(buf.reshape(-1, W), cv2.COLOR_YUV2BGR_I420, dst=frame[r0:r1])
+                yield i, frame
+    except av.FFmpegError as e:
+        raise InputError(f"frame {i + 1} does not decode ({_ffmpeg_reason(e)})", path) from None
+    if i + 1 < stop:
+        raise InputError(f"frame {i + 1} does not decode (truncated or corrupt video?)", path)
 
 
 class VideoReader:
@@ -288,3 +341,29 @@ class VideoReader:
         stop = self.frame_count if stop is None else min(int(stop), self.frame_count)
         for i in range(int(start), stop, int(step)):
             yield i, self.read(i)
+
+    def band_rows(self, rows: tuple[int, int]) -> tuple[int, int] | None:
+        """The rows ``iter_bands`` fills for the wanted ``rows`` = (first, last + 1), or None
+        when it would decode whole frames (rotated video or not 4:2:0 8-bit)."""
+        r0, r1 = max(0, int(rows[0])), min(self.meta.height, int(rows[1]))
+        if self.rotation != 0 or self.meta.pix_fmt not in _BAND_PIX_FMTS or self.meta.coded_width % 2:
+            return None
+        return r0 - r0 % 2, min(self.meta.height, r1 + r1 % 2)
+
+    def iter_bands(self, rows: tuple[int, int], start: int = 0, stop: int | None = None,
+                   step: int = 1) -> Iterator[tuple[int, np.ndarray]]:
+        """Like ``iter_frames`` (sequential), but only image rows ``rows`` = (first, last + 1)
+        are converted to BGR; the other rows of every (H, W, 3) frame are 0.
+
+        For the IPM passes, which read only the ground below the horizon: converting a
+        third of the rows makes the decode pass ~30 % cheaper.  The 4:2:0 planes are
+        converted with OpenCV's BT.601 conversion (full-range video is first mapped to
+        video range), which differs from ``read``'s swscale conversion by at most a few
+        grey levels.  Rotated or non-4:2:0 videos get whole frames from ``iter_frames``.
+        """
+        band = self.band_rows(rows)
+        stop = self.frame_count if stop is None else min(int(stop), self.frame_count)
+        if band is None:
+            yield from self.iter_frames(start, stop, step)
+            return
+        yield from _iter_bands_av(self.path, band, int(start), stop, int(step), self.meta.height, self.meta.width)

@@ -28,6 +28,7 @@ pip_quiet() {  # pip's full output goes to .venv/setup.log; shown only when it f
 pip_quiet --upgrade pip
 # torch is pinned to the CPU build (torch==2.13.0) so no multi-GB CUDA build is pulled.
 pip_quiet "torch==2.13.0"
-pip_quiet -e ".[review,test]"
+# ray: the optional extra of build-dataset --executor ray, installed so that its tests run
+pip_quiet -e ".[review,test,ray]"
 echo "$want" > "$stamp"
 echo "setup: .venv ready" >&2

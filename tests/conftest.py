@@ -10,13 +10,14 @@ BDD_MOVING = "06d501fd-a9ffc960"  # drives ~180 m (7-8 m/s), then turns slowly
 BDD_STATIONARY = "06d54ae6-76749641"  # parked: ~4 m of GPS drift, speed 0
 
 
-def write_test_video(path, n_frames=30, fps=10, size=(64, 48), rotation_ccw=0, faststart=False, frame_fn=None):
+def write_test_video(path, n_frames=30, fps=10, size=(64, 48), rotation_ccw=0, faststart=False, frame_fn=None,
+                     pix_fmt="yuv420p"):
     """Write a small H.264 ``.mov`` with PyAV.
 
     ``frame_fn(i) -> (H, W, 3) uint8 RGB`` gives the *coded* frames (default: a flat
     frame of value 4 * i, so the index can be read back); ``rotation_ccw`` sets the
     display matrix (counter-clockwise degrees, like a phone's rotation tag).
-    ``size`` = (W, H) of the coded frames.
+    ``size`` = (W, H) of the coded frames; ``pix_fmt`` "yuvj420p" writes full-range video.
     """
     import av
 
@@ -27,7 +28,7 @@ def write_test_video(path, n_frames=30, fps=10, size=(64, 48), rotation_ccw=0, f
     options = {"movflags": "faststart"} if faststart else {}
     with av.open(str(path), "w", options=options) as c:
         s = c.add_stream("libx264", rate=fps)
-        s.width, s.height, s.pix_fmt = w, h, "yuv420p"
+        s.width, s.height, s.pix_fmt = w, h, pix_fmt
         s.codec_context.gop_size = 12
         s.codec_context.options = {"crf": "10", "preset": "ultrafast"}
         if rotation_ccw:

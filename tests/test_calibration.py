@@ -295,3 +295,20 @@ def test_key_frame_reader_counts_frames_like_the_video_reader(synth_clip):
                 return 1.0 - np.corrcoef(y.ravel(), ref.ravel())[0, 1]
             near = [j for j in (i - 1, i + 1) if 0 <= j < r.frame_count]
             assert dist(i) < min(dist(j) for j in near)
+
+
+def test_brent_root_matches_scipy():
+    import math
+
+    from scipy.optimize import brentq
+
+    from bddmap.calibration import brent_root
+
+    cases = [(lambda x: x**3 - 2 * x - 5, 2.0, 3.0), (math.cos, 0.0, 3.0), (lambda x: math.atan(x - 0.3), -5.0, 9.0),
+             (lambda x: math.exp(x) - 1e-3, -10.0, 1.0), (lambda x: (x - 1e-9) * 1e6, -1.0, 1.0),
+             (lambda x: math.tan(x) - 0.02, -1.0, 1.2)]
+    for f, a, b in cases:
+        r = brent_root(f, a, b)
+        assert abs(r - brentq(f, a, b, xtol=1e-15, rtol=1e-15)) < 1e-12 and abs(f(r)) < 1e-9
+    with pytest.raises(ValueError):
+        brent_root(lambda x: x * x + 1, -1.0, 1.0)

@@ -1,10 +1,15 @@
-"""build-dataset: pairing, a real process pool, rejections recorded, resume, interrupt safety."""
+"""build-dataset: pairing, a real process pool, rejections recorded, resume, interrupt safety;
+the Ray executor against a local Ray instance started here."""
 
 import json
+import logging
+import os
 import shutil
 import signal
 import subprocess
 import sys
+import tempfile
+import textwrap
 import time
 from pathlib import Path
 
@@ -133,3 +138,152 @@ def test_bad_folders(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["build-dataset", str(tmp_path), str(tmp_path), "--out", str(tmp_path / "o"), "--workers", "0"])
     assert e.value.code == 2
+
+
+# --------------------------------------------------------------------------- the Ray executor (extra bddmap[ray])
+RAY_OBJECT_STORE = 100 * 2**20
+
+
+def _ray_processes(session_root: str) -> list[str]:
+    """Command lines of the live processes of the Ray instance whose temp folder is ``session_root``."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if session_root in cmd:
+                found.append(cmd[:120])
+    return found
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    """A local Ray instance (2 CPUs, a 100 MB object store, its files in a temp folder of its own),
+    shut down after this module's tests, even when they fail."""
+    import ray
+
+    assert not ray.is_initialized()
+    root = tempfile.mkdtemp(prefix="bddray")  # short: Ray's socket paths must fit in 107 bytes
+    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=RAY_OBJECT_STORE, _temp_dir=root,
+             log_to_driver=False, logging_level=logging.WARNING)
+    yield ray
+    ray.shutdown()
+    shutil.rmtree(root, ignore_errors=True)
+
+
+def _full_rows(ds: Path) -> list[dict]:
+    return [{k: v for k, v in r.items() if k != "seconds"} for r in json.loads((ds / "index.json").read_text())["clips"]]
+
+
+def test_ray_executor_equals_local(source, tmp_path, ray_local, capsys):
+    args = ["build-dataset", str(source / "videos"), str(source / "info"), "--workers", "2", "--quiet"]
+    assert main(args + ["--out", str(tmp_path / "ray"), "--executor", "ray"]) == 0
+    assert ray_local.is_initialized()  # the executor leaves a Ray it did not start running
+    assert main(args + ["--out", str(tmp_path / "local"), "--executor", "local"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].split(": ", 1)[1].split(";")[:2] == out[1].split(": ", 1)[1].split(";")[:2]
+    ray_rows, local_rows = _full_rows(tmp_path / "ray"), _full_rows(tmp_path / "local")
+    assert len(ray_rows) == 4 and ray_rows == local_rows  # statuses, reasons, messages, stages, element counts
+    rows = {r["clip_id"]: r for r in ray_rows}
+    assert (rows["00000000-badvideo"]["status"], rows["00000000-badvideo"]["reason"]) == ("failed", "input_error")
+    assert (rows["11111111-noinfo00"]["status"], rows["11111111-noinfo00"]["reason"]) == ("rejected", "no_info")
+    for f in ("summary.md", "splits.json", "stats.json"):
+        assert (tmp_path / "ray" / f).read_text() == (tmp_path / "local" / f).read_text(), f
+    for r in ray_rows:
+        if r["status"] == "accepted":
+            a, b = (tmp_path / d / "clips" / r["clip_id"] for d in ("ray", "local"))
+            assert (a / "pixelmap.png").read_bytes() == (b / "pixelmap.png").read_bytes()
+            assert json.loads((a / "elements.json").read_text())["elements"] == \
+                json.loads((b / "elements.json").read_text())["elements"]
+    # a rerun on Ray resumes: every stage of the accepted clips is up to date
+    assert main(args + ["--out", str(tmp_path / "ray"), "--executor", "ray"]) == 0
+    for r in _full_rows(tmp_path / "ray"):
+        if r["status"] == "accepted":
+            assert set(r["stages"].values()) == {"skipped"}
+
+
+def test_ray_worker_death_and_raise_are_rows(source, tmp_path, ray_local):
+    """A task whose worker process dies (on each of its 3 attempts) or that raises becomes a failed row;
+    the other tasks finish."""
+    from bddmap.dataset_ray import RayExecutor
+
+    attempts = tmp_path / "attempts"
+    attempts.mkdir()
+
+    def task(pair, out, config, force):  # a local function: Ray ships it by value to its workers
+        (attempts / f"{pair.clip_id}.{os.getpid()}").touch()
+        if pair.clip_id == "00000000-badvideo":
+            os._exit(3)  # the worker process dies, as when the kernel kills it
+        if pair.clip_id == "11111111-noinfo00":
+            raise RuntimeError("a bug in the task")
+        return {"clip_id": pair.clip_id, "status": "ok"}
+
+    pairs = pair_clips(source / "videos", source / "info")
+    items = [(p, tmp_path / "ds", None, False) for p in pairs]
+    got = {it[0].clip_id: row for it, row in RayExecutor().map_unordered(task, items)}
+    assert ray_local.is_initialized()
+    assert sorted(got) == sorted(p.clip_id for p in pairs)
+    dead = got["00000000-badvideo"]
+    assert (dead["status"], dead["reason"]) == ("failed", "worker_died") and "worker process died" in dead["message"]
+    assert dead["video"].endswith("00000000-badvideo.mov") and dead["info"].endswith("00000000-badvideo.json")
+    assert len(list(attempts.glob("00000000-badvideo.*"))) == 3  # Ray retried it twice, each time in a new worker
+    bug = got["11111111-noinfo00"]
+    assert (bug["status"], bug["reason"]) == ("failed", "internal_error")
+    assert bug["message"] == "RuntimeError: a bug in the task" and "a bug in the task" in bug["traceback"]
+    assert len(list(attempts.glob("11111111-noinfo00.*"))) == 1  # an exception is not retried
+    assert [r["status"] for c, r in sorted(got.items()) if c[0] not in "01"] == ["ok", "ok"]
+
+
+def test_ray_executor_stops_only_the_instance_it_started():
+    """Without a Ray in the process, the executor starts a local instance and shuts it down at the end
+    (in a fresh interpreter, so that the module's instance is not in it)."""
+    root = tempfile.mkdtemp(prefix="bddray")
+    script = textwrap.dedent(f"""
+        import ray
+        from bddmap.dataset_ray import RayExecutor
+
+        def square(x):
+            return x * x
+
+        ex = RayExecutor(num_cpus=2, init_kwargs=dict(include_dashboard=False, object_store_memory={RAY_OBJECT_STORE},
+                                                      _temp_dir={root!r}))
+        res = ex.map_unordered(square, [(i,) for i in range(6)])
+        first = next(res)
+        print("running", ray.is_initialized(), ray.cluster_resources()["CPU"])
+        print("results", sorted([first[1]] + [r for _, r in res]))
+        print("after", ray.is_initialized())
+    """)
+    try:
+        p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+                           env={k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"})
+        assert p.returncode == 0, p.stderr[-2000:]
+        assert p.stdout.splitlines()[:3] == ["running True 2.0", "results [0, 1, 4, 9, 16, 25]", "after False"]
+        for _ in range(100):  # the raylet, GCS and workers exit within moments of ray.shutdown()
+            if not _ray_processes(root):
+                break
+            time.sleep(0.1)
+        assert not _ray_processes(root)
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def test_ray_not_installed_is_one_line(source, tmp_path):
+    """Without the extra (ray hidden from the interpreter), --executor ray fails with one line, exit 1."""
+    script = ("import sys; sys.modules['ray'] = None\n"
+              "from bddmap.cli import main\n"
+              f"sys.exit(main(['build-dataset', {str(source / 'videos')!r}, {str(source / 'info')!r}, "
+              f"'--out', {str(tmp_path / 'ds')!r}, '--executor', 'ray']))")
+    p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1
+    assert p.stderr.strip().splitlines() == [
+        "bddmap build-dataset: error: --executor ray needs the optional extra: pip install 'bddmap[ray]'"]
+    assert not (tmp_path / "ds").exists()  # refused before any work
+
+
+def test_ray_address_needs_ray_executor(source, tmp_path, capsys):
+    assert main(["build-dataset", str(source / "videos"), str(source / "info"), "--out", str(tmp_path / "ds"),
+                 "--ray-address", "auto"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "bddmap build-dataset: error: --ray-address needs --executor ray"]

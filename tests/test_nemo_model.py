@@ -64,11 +64,43 @@ def test_all_parameters_get_gradients(name):
     cfg = ablation(preset("cpu", smooth_input=True, lsa_pos="learned"), name)
     m = NeMO(cfg).train()
     bev, poses, masks = clip()
-    out = m.forward_clip(bev, poses, m.plane_for(poses, G, 40, 40), G, masks)
     target = torch.randint(0, 4, (2, 40, 40))
-    m.loss(out, target).backward()
+    # the cpu preset's zero-initialised layers (prior "overwrite") pass gradients on after one step
+    opt = torch.optim.SGD(m.parameters(), lr=0.1)
+    for _ in range(2):
+        opt.zero_grad()
+        out = m.forward_clip(bev, poses, m.plane_for(poses, G, 40, 40), G, masks)
+        m.loss(out, target).backward()
+        opt.step()
     for n, p in m.named_parameters():
         assert p.grad is not None and p.grad.abs().sum() > 0, n
+
+
+@pytest.mark.parametrize("frame", ["world", "ego"])
+def test_untrained_nemo_with_the_overwrite_prior_is_overwrite(frame):
+    torch.manual_seed(0)
+    bev, poses, masks = clip()
+    nemo = NeMO(preset("cpu", fusion_frame=frame)).eval()
+    assert nemo.cfg.prior == "overwrite"
+    plane = nemo.plane_for(poses, G, 40, 48)
+    with torch.no_grad():
+        a = nemo.forward_clip(bev, poses, plane, G, masks)
+        b = Overwrite().forward_clip(bev, poses, plane, G, masks)
+    assert torch.equal(a.observed, b.observed)
+    o = a.observed
+    pa, pb = nemo.to_probs(a.logits).permute(0, 2, 3, 1)[o], b.logits.permute(0, 2, 3, 1)[o]
+    same = (pa.argmax(-1) == pb.argmax(-1)).float().mean()
+    pn = pb.clamp_min(NeMO.PRIOR_FLOOR)
+    close = ((pa - pn / pn.sum(-1, keepdim=True)).abs().max(-1).values < 1e-5).float().mean()
+    if frame == "world":  # the same map; equal probabilities but where NeMO masks the view before warping
+        assert same == 1.0 and close > 0.97
+    else:  # "ego" resamples the fused logits back to the map (Overwrite resamples probabilities)
+        assert same > 0.95
+    # the paper's plain logits do not start there
+    plain = NeMO(preset("cpu", fusion_frame=frame, prior="none")).eval()
+    with torch.no_grad():
+        c = plain.forward_clip(bev, poses, plane, G, masks)
+    assert (plain.to_probs(c.logits).argmax(1)[o] != b.logits.argmax(1)[o]).float().mean() > 0.2
 
 
 def test_tiny_training_lowers_loss():

@@ -113,3 +113,62 @@ def test_write_mosaic_files(tmp_path):
     assert (img[..., 2] == 200).all()
     assert np.isclose(grid.x0, 0.75) and np.isclose(grid.y0, 0.45)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["pixelmap.png", "pixelmap_source.png"]
+
+
+def test_decoder_errors_reach_the_caller_and_the_thread_stops():
+    import threading
+
+    import pytest
+
+    from bddmap.pixelmap import _Prefetch
+
+    K, T, poses = setup()
+    cfg = PixelmapConfig(resolution=RES, max_range=12.0, max_lateral=6.0, tile=64)
+
+    def frames():
+        for i, p in enumerate(poses):
+            if i == 7:
+                raise RuntimeError("frame 7 does not decode")
+            yield i, render(p, K, T)
+
+    with pytest.raises(RuntimeError, match="frame 7"):
+        build_mosaic(frames(), poses, K, T, hood_rows=0, cfg=cfg)
+    # a consumer that stops early: the producer stops too (its generator is closed)
+    closed = threading.Event()
+
+    def endless():
+        try:
+            i = 0
+            while True:
+                yield i
+                i += 1
+        finally:
+            closed.set()
+
+    pre = _Prefetch(endless(), depth=4)
+    it = iter(pre)
+    assert [next(it) for _ in range(3)] == [0, 1, 2]
+    pre.close()
+    assert closed.wait(2.0) and not pre._t.is_alive()
+
+
+def test_owned_pixels_are_exactly_the_source_map():
+    """Each frame's Owned pixels are where the source map holds its index, and no pixel twice."""
+    from bddmap.pixelmap import _footprint_in_grid, plan_ownership
+
+    K, T, poses = setup()
+    cfg = PixelmapConfig(resolution=RES, max_range=12.0, max_lateral=6.0, tile=64)
+    fp = ipm_footprint(K, T, W, H, 0, cfg)
+    m = TiledMosaic(cfg.resolution, cfg.tile)
+    owned = plan_ownership(m, poses, range(len(poses)), fp)
+    _, src = m.to_arrays()
+    r0, _, c0, _ = m.extent
+    total = 0
+    for i, o in owned.items():
+        rows, cols = o.grid_rc()
+        assert (src[rows - r0, cols - c0] == i).all()
+        total += len(o)
+    assert total == int(np.count_nonzero(src != SOURCE_NONE))
+    # the newest frame owns its whole footprint
+    _, valid, _, _ = _footprint_in_grid(poses[-1], fp, m.grid_from_world())
+    assert len(owned[len(poses) - 1]) == int(valid.sum())

@@ -327,3 +327,19 @@ def test_synth_clip_end_to_end(tmp_path, synth_clip):
     acc = synth_accuracy(t, tx, ty, tyaw, tv, raw)
     assert acc["pos_rmse"] < acc["raw_rmse"], acc
     assert acc["yaw_rmse_deg"] <= 2.0, acc
+
+
+def test_hermite_matches_scipy():
+    from scipy.interpolate import CubicHermiteSpline
+
+    from bddmap.trajectory import hermite
+
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.uniform(0.2, 1.5, 12))
+    p, m = rng.normal(size=(12, 2)), rng.normal(size=(12, 2))
+    t_out = np.linspace(t[0] - 0.3, t[-1] + 0.3, 500)
+    ref = CubicHermiteSpline(t, p, m, axis=0)
+    pos, vel = hermite(t, p, m, t_out)
+    assert np.allclose(pos, ref(t_out), atol=1e-9) and np.allclose(vel, ref(t_out, 1), atol=1e-9)
+    pk, vk = hermite(t, p, m, t)  # interpolates values and slopes at the knots
+    assert np.allclose(pk, p) and np.allclose(vk, m)

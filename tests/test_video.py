@@ -112,3 +112,50 @@ def test_junk_and_missing(tmp_path, content):
         probe(p)
     with pytest.raises(InputError, match="not found"):
         probe(tmp_path / "missing.mov")
+
+
+# ------------------------------------------------------------------ bands (the IPM passes' decoding)
+def _textured(i, w=64, h=48):
+    y, x = np.mgrid[0:h, 0:w]
+    base = 128 + 60 * np.sin(x / 5.0 + i * 0.3) * np.cos(y / 7.0)
+    rgb = np.stack([base, base * 0.8 + 30, 255 - base], -1)
+    return np.clip(rgb, 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("pix_fmt", ["yuv420p", "yuvj420p"])
+def test_bands_match_full_frames(tmp_path, pix_fmt):
+    path = write_test_video(tmp_path / "t.mov", n_frames=24, pix_fmt=pix_fmt, frame_fn=_textured)
+    with VideoReader(path) as v, VideoReader(path) as ref:
+        assert v.meta.pix_fmt == pix_fmt
+        band = v.band_rows((11, 31))
+        assert band == (10, 32)  # widened to whole chroma rows
+        got = list(v.iter_bands((11, 31), 2, 20, 3))
+        assert [i for i, _ in got] == [i for i, _ in ref.iter_frames(2, 20, 3)] == [2, 5, 8, 11, 14, 17]
+        for i, f in got:
+            full = ref.read(i)
+            assert f.shape == full.shape and f.dtype == np.uint8
+            d = np.abs(f[10:32].astype(int) - full[10:32])
+            assert d.mean() < 1.5 and d.max() <= 6, (i, d.mean(), d.max())  # swscale vs OpenCV's BT.601
+            assert not f[:10].any() and not f[32:].any()
+
+
+def test_bands_of_a_rotated_video_are_whole_upright_frames(tmp_path):
+    coded = _textured(0, 48, 64)
+    path = write_test_video(tmp_path / "r.mov", n_frames=4, size=(48, 64), rotation_ccw=-90, frame_fn=lambda i: coded)
+    with VideoReader(path) as v, VideoReader(path) as ref:
+        assert v.band_rows((10, 20)) is None
+        for i, f in v.iter_bands((10, 20)):
+            np.testing.assert_array_equal(f, ref.read(i))
+
+
+def test_bands_of_a_truncated_video_are_one_clear_error(tmp_path):
+    good = write_test_video(tmp_path / "fs.mov", n_frames=40, faststart=True,
+                            frame_fn=lambda i: np.random.default_rng(i).integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    bad = tmp_path / "fs_trunc.mov"
+    bad.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with VideoReader(bad, frame_count=40) as v:
+        with pytest.raises(InputError) as e:
+            for _ in v.iter_bands((0, 20)):
+                pass
+    msg = str(e.value)
+    assert str(bad) in msg and "\n" not in msg and "does not decode" in msg

@@ -1,21 +1,32 @@
-"""``bddmap build-dataset VIDEOS INFOS --out DATASET``: many clips, in parallel, resumable."""
+"""``bddmap build-dataset VIDEOS INFOS --out DATASET [--executor local|ray]``: many clips, in parallel, resumable."""
 
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 from ..dataset import build_dataset
 from .common import add_force, add_quiet, positive_int
 
-HELP = "run the pipeline over many clips (process pool, resumable) with a rejection report, splits and statistics"
+HELP = "run the pipeline over many clips (process pool or Ray, resumable) with a rejection report, splits and statistics"
 
 
 def add_arguments(p) -> None:
     p.add_argument("videos", type=Path, metavar="VIDEOS_DIR", help="folder of videos (<id>.mov, searched recursively)")
     p.add_argument("infos", type=Path, metavar="INFO_DIR", help="folder of info JSON files (<id>.json)")
     p.add_argument("--out", type=Path, required=True, metavar="DATASET", help="the dataset folder (created or resumed)")
-    p.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, metavar="N", help="worker processes (default: the cores)")
+    p.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, metavar="N",
+                   help="worker processes (default: the cores); with --executor ray, the CPUs of the local Ray "
+                        "instance it starts (a cluster uses all of its own)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="local: a process pool on this machine (default); ray: tasks on Ray, for several machines "
+                        "(optional extra: pip install 'bddmap[ray]'; every node needs bddmap and the folders "
+                        "at the same paths)")
+    p.add_argument("--ray-address", metavar="ADDR",
+                   help="with --executor ray: the cluster to join ('auto': this machine's cluster from `ray start`, "
+                        "HOST:PORT, or ray://HOST:10001); default: $RAY_ADDRESS, else a new local Ray instance "
+                        "that is stopped at the end")
     p.add_argument("--limit", type=positive_int, metavar="K", help="only the first K clips (by id)")
     p.add_argument("--attributes", type=Path, metavar="FILE", help="BDD100K labels JSON with weather/scene/timeofday attributes")
     p.add_argument("--val-fraction", type=float, default=46 / 446, help="share of scenes in val (default 46/446, as the paper)")
@@ -24,8 +35,17 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
+    executor = None
+    if args.executor == "ray":
+        from ..dataset_ray import RayExecutor
+
+        executor = RayExecutor(address=args.ray_address, num_cpus=args.workers)
+    elif args.ray_address:
+        print("bddmap build-dataset: error: --ray-address needs --executor ray", file=sys.stderr)
+        return 2
     res = build_dataset(args.videos, args.infos, args.out, workers=args.workers, limit=args.limit, force=args.force,
-                        quiet=args.quiet, attributes=args.attributes, val_fraction=args.val_fraction)
+                        quiet=args.quiet, attributes=args.attributes, val_fraction=args.val_fraction,
+                        executor=executor)
     n = len(res["rows"])
     rejected = {}
     for r in res["rows"]:

@@ -32,7 +32,23 @@ def add_arguments(p) -> None:
     p.add_argument("--class-weight", type=_weights, metavar="W0,W1,W2,W3",
                    help="fusion: cross-entropy weights of background, divider, ped_crossing, boundary "
                         "(default: none, as the paper; the frontend always uses 1,3,3,3)")
+    p.add_argument("--pose-noise", type=_sigma, default=0.0, metavar="SIGMA",
+                   help="fusion: train on poses with Gaussian noise of up to SIGMA m (x, y) and SIGMA deg (yaw), "
+                        "drawn per clip, as the benchmark's pose-noise test (default 0, as the paper)")
     add_quiet(p)
+
+
+def _sigma(text: str) -> float:
+    import argparse
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a number expected, got {text!r}") from None
+    if not (math.isfinite(v) and 0 <= v <= 5):
+        raise argparse.ArgumentTypeError(f"must be between 0 and 5, got {text!r}")
+    return v
 
 
 def _weights(text: str) -> tuple[float, ...]:
@@ -53,14 +69,15 @@ def run(args) -> int:
 
     T.threads(args.threads)
     if args.stage == "frontend":
-        if args.ablation or args.frontend or args.class_weight:
-            raise InputError("--ablation, --frontend and --class-weight belong to --stage fusion", args.dataset)
+        if args.ablation or args.frontend or args.class_weight or args.pose_noise:
+            raise InputError("--ablation, --frontend, --class-weight and --pose-noise belong to --stage fusion",
+                             args.dataset)
         res = T.train_frontend(args.dataset, args.out, preset=args.preset, epochs=args.epochs, minutes=args.minutes,
                                seed=args.seed, batch_size=args.batch_size or 8, quiet=args.quiet)
     else:
         frontend = args.frontend or args.dataset / "checkpoints" / "frontend.pt"
         res = T.train_fusion(args.dataset, frontend, args.out, preset=args.preset, ablation=args.ablation,
                              epochs=args.epochs, minutes=args.minutes, seed=args.seed, batch_size=args.batch_size or 1,
-                             quiet=args.quiet, class_weight=args.class_weight)
+                             quiet=args.quiet, class_weight=args.class_weight, pose_noise=args.pose_noise)
     print(res.summary())
     return 0

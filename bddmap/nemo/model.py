@@ -239,6 +239,12 @@ def clip_loss(out: ClipOutput, target: torch.Tensor, supervision: str = "many_to
 class NeMO(FuserBase):
     """The NeMO fuser: (smoothing) + LSA + HomoGridFusion; state = 4-channel logits.
 
+    ``cfg.prior = "overwrite"`` (the cpu preset; beyond the paper) adds the current
+    frame's log-probabilities to the fusion's output on the cells it covers, with the
+    fusion's last layer initialised to zero: an untrained model is exactly Overwrite,
+    and training learns when to keep the history or blend (a residual formulation; on
+    small datasets the paper's plain logits start far below the baselines).
+
     Example:
         >>> import torch
         >>> from bddmap.geometry import BevGrid
@@ -264,6 +270,11 @@ class NeMO(FuserBase):
         )
         self.fusion = HomoGridFusion(cfg)
         self.halo = self.fusion.halo if self.frame == "world" else 0
+        if cfg.prior == "overwrite":  # start as Overwrite: LSA passes its input, the fusion's correction is 0
+            zero = [self.fusion.block2.mlp[-1]] + ([self.lsa.out_proj] if self.lsa is not None and cfg.lsa_residual else [])
+            for layer in zero:
+                nn.init.zeros_(layer.weight)
+                nn.init.zeros_(layer.bias)
 
     def prepare(self, bev, mask):
         x = bev * mask[:, None].to(bev.dtype)
@@ -279,7 +290,14 @@ class NeMO(FuserBase):
         m = cur_mask[:, None].to(cur.dtype)
         hist_in = torch.cat([h * obs, obs], 1)
         cur_in = torch.cat([cur * m, m], 1)
-        return self.fusion(torch.stack([hist_in, cur_in], 1), cells=cur_mask)
+        fused = self.fusion(torch.stack([hist_in, cur_in], 1), cells=cur_mask)
+        if self.cfg.prior == "overwrite":  # residual on the current frame's log-probabilities
+            p = cur.clamp(self.PRIOR_FLOOR, 1.0)
+            fused = fused + torch.log(p / p.sum(1, keepdim=True)) * m
+        return fused
+
+    #: probability floor of the ``overwrite`` prior (log 1e-3 = -6.9: a confident but finite vote)
+    PRIOR_FLOOR = 1e-3
 
     def to_probs(self, state):
         return torch.softmax(state, 1)

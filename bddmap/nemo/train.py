@@ -345,15 +345,21 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
                  cfg: NemoConfig | None = None, epochs: int | None = None, minutes: float | None = None, seed: int = 0,
                  batch_size: int = 1, lr: float = 1e-3, weight_decay: float = 1e-7, quiet: bool = False,
                  max_steps: int | None = None, plane: int | None = None,
-                 class_weight: tuple | None = None) -> TrainResult:
+                 class_weight: tuple | None = None, pose_noise: float = 0.0) -> TrainResult:
     """Train NeMO on the training clips with a frozen frontend; returns a :class:`TrainResult`.
 
     ``frontend``: a frontend checkpoint (``bddmap train --stage frontend``), an
     :class:`IpmFrontend`, or a folder of BEV prediction files (an external frontend).
     ``cfg`` overrides ``preset`` + ``ablation``; ``plane`` the plane side (default :func:`plane_cells`);
     ``class_weight`` (4 weights) weighs the cross-entropy (default: none, as the paper).
+    ``pose_noise`` (sigma, default 0 = the paper): each training clip's fusion poses get
+    Gaussian noise of s metres on x and y and s degrees on yaw, s drawn uniformly in
+    [0, sigma] per clip, while the ground truth stays where it is (the benchmark's
+    noise model), so the fusion learns not to trust a single misplaced frame.
     """
     t0 = time.perf_counter()
+    if not (pose_noise >= 0 and math.isfinite(pose_noise)):
+        raise ValueError(f"pose_noise must be >= 0, got {pose_noise}")
     data = dataset if isinstance(dataset, NemoData) else NemoData(dataset)
     if cfg is None:
         cfg = nemo_preset(preset)
@@ -405,7 +411,8 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
                  "bev_grid": {"rows": grid.rows, "cols": grid.cols, "resolution": grid.resolution, "x_min": grid.x_min},
                  "plane": P, "frontend": finfo, "train_scenes": len(train_ids), "val_scenes": len(val_ids),
                  "train_clips": len(train_ds), "T": data.T, "D": data.D, "lr": lr, "weight_decay": weight_decay,
-                 "batch_size": batch_size, "class_weight": None if weight is None else weight.tolist()}
+                 "batch_size": batch_size, "class_weight": None if weight is None else weight.tolist(),
+                 "pose_noise": float(pose_noise)}
     best, best_epoch, history, train_loss, epoch = math.inf, 0, [], math.nan, 0
     model.train()
     while epoch < budget.epochs and not budget.out_of_time():
@@ -413,7 +420,10 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
         tot, n = 0.0, 0
         bar = progress(loader, desc=f"fusion epoch {epoch}", quiet=quiet, unit="clip" if batch_size == 1 else "batch")
         for batch, plane_spec in bar:
-            out_c = model.forward_clip(batch["bev"], batch["poses"], plane_spec, grid, batch["mask"])
+            poses = batch["poses"]
+            if pose_noise > 0:
+                poses = noisy_poses(poses, pose_noise, gen)
+            out_c = model.forward_clip(batch["bev"], poses, plane_spec, grid, batch["mask"])
             loss = model.loss(out_c, batch["plane_target"], weight)
             opt.zero_grad()
             loss.backward()
@@ -440,6 +450,15 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
     h = history[best_epoch - 1]
     return TrainResult("fusion", out, epoch, budget.steps, train_loss, h["val_loss"], h["val_miou"], best_epoch,
                        time.perf_counter() - t0, history, {"what": what, "clips": len(train_ds)})
+
+
+def noisy_poses(poses: torch.Tensor, sigma: float, gen: torch.Generator) -> torch.Tensor:
+    """``poses`` (B, T, 3) plus Gaussian noise: s m on x, y and s degrees on yaw, with s
+    uniform in [0, sigma] per clip (the training augmentation of ``train_fusion``)."""
+    p = torch.as_tensor(poses, dtype=torch.float64)
+    s = torch.rand(p.shape[0], 1, 1, generator=gen, dtype=torch.float64) * float(sigma)
+    scale = torch.tensor([1.0, 1.0, math.pi / 180.0], dtype=torch.float64)
+    return p + torch.randn(p.shape, generator=gen, dtype=torch.float64) * s * scale
 
 
 def threads(n: int | None) -> None:
