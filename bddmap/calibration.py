@@ -1034,10 +1034,10 @@ class StageResult:
 
 def load_calibration(clip) -> Calibration:
     """Read and validate ``calibration.json`` of a clip folder."""
-    from .schemas import validate
+    from .schemas import validate_file
 
     d = clip.load_json("calibration")
-    validate("calibration", d, clip.path("calibration"))
+    validate_file("calibration", d, clip.path("calibration"))
     return Calibration.from_json(d)
 
 
@@ -1048,7 +1048,7 @@ def run_stage(clip, config: CalibrationConfig = CalibrationConfig(), lanes_path=
     is removed) and raised as ``RejectedClip``."""
     from .ingest import clear_rejection, load_manifest, record_rejection, source_paths
     from .lanes import load_lanes
-    from .schemas import validate
+    from .schemas import remember_valid, validate
     from .trajectory import load_trajectory
 
     manifest = load_manifest(clip)
@@ -1078,6 +1078,7 @@ def run_stage(clip, config: CalibrationConfig = CalibrationConfig(), lanes_path=
     record = clip.make_record(STAGE, stage_cfg, inputs)
     validate("calibration", {**obj, "produced_by": record}, clip.path("calibration"))
     clip.save_json("calibration", obj, record)
+    remember_valid("calibration", clip.path("calibration"))
     clear_rejection(clip, STAGE)
     clip.save_report(
         STAGE,

@@ -112,6 +112,7 @@ def run_one(pair: Pair, out: Path, config: PipelineConfig, force: bool) -> dict:
 def _worker_init():
     # one thread per worker for the numeric libraries: the pool provides the parallelism
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("BDDMAP_THREADS", "1")  # each clip in one thread (bddmap.video.threads_per_clip)
     try:
         import cv2
 

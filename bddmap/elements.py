@@ -195,40 +195,82 @@ class SharedEvidence:
         self.evidence: EvidencePass | None = None
         self._thread = None
         self._outcome: list = []
+        self._aborted = False
 
     def start(self, poses: np.ndarray, K, cam_from_ego, hood_rows: int, frame_count: int) -> None:
+        """Learn the pass's poses, camera and hood; start the detection thread."""
+        import queue
+        import threading
+
+        from .video import threads_per_clip
+
         used = _used_frames(poses[:frame_count], self.config.frame_step, self.config.min_move)
         self.evidence = EvidencePass(np.asarray(poses), K, cam_from_ego, hood_rows, self.config, used)
+        self._outcome = []
+        self._aborted = False
+        if threads_per_clip() == 1:  # inline: detect in __call__, vectorize in result()
+            self._thread = None
+            return
+        self._queue = queue.Queue(maxsize=16)
+        self._thread = threading.Thread(target=self._work, daemon=True)
+        self._thread.start()
+
+    _END = None
+
+    def _work(self) -> None:
+        """Detect on the queued frames (OpenCV releases the GIL, so this overlaps with the
+        pixel map's sampling), then vectorize; exceptions are kept for ``result``."""
+        ev, err = self.evidence, None
+        while True:
+            item = self._queue.get()
+            if item is self._END:
+                break
+            if err is None:
+                try:
+                    ev(*item)
+                except BaseException as e:  # keep draining so the decoding pass never blocks
+                    err = e
+        if self._aborted:
+            return
+        try:
+            if err is not None:
+                raise err
+            self._outcome.append(_vectorized(ev.grid, ev.poses, self.config, ev.seconds))
+        except BaseException as e:  # re-raised by result()
+            self._outcome.append(e)
 
     def __call__(self, index: int, frame: np.ndarray) -> None:
-        if self.evidence is not None:
-            self.evidence(index, frame)
+        ev = self.evidence
+        if ev is not None and (ev.used is None or index in ev.used):
+            if self._thread is None:
+                ev(index, frame)
+            else:
+                self._queue.put((index, frame))
 
     def rows(self, width: int, height: int) -> tuple[int, int] | None:
         """Image rows (first, last + 1) this consumer reads (None before ``start``)."""
         return None if self.evidence is None else self.evidence.rows(width, height)
 
     def finish(self) -> None:
-        """The decoding pass is over: vectorize in a background thread (it overlaps with
-        the pixel map's PNG writing, which spends its time in zlib without the GIL)."""
-        import threading
+        """The decoding pass is over: the thread detects what is queued, then vectorizes (it
+        overlaps with the pixel map's PNG writing, which spends its time in zlib without
+        the GIL); ``result`` waits for it."""
+        if self._thread is not None:
+            self._queue.put(self._END)
 
-        if self.evidence is None or self._thread is not None:
-            return
-        ev = self.evidence
-
-        def work():
-            try:
-                self._outcome.append(_vectorized(ev.grid, ev.poses, self.config, ev.seconds))
-            except BaseException as e:  # re-raised by result()
-                self._outcome.append(e)
-
-        self._thread = threading.Thread(target=work, daemon=True)
-        self._thread.start()
+    def abort(self) -> None:
+        """The pass failed: stop the thread without vectorizing."""
+        self._aborted = True
+        if self._thread is not None:
+            self._queue.put(self._END)
+            self._thread.join()
+            self._thread = None
 
     def result(self) -> "ElementsResult":
-        """The vectorized elements of the evidence (waits for ``finish``'s thread)."""
+        """The vectorized elements of the evidence (waits for the thread)."""
         if self._thread is None:
+            if self.evidence is None or self._aborted:
+                raise RuntimeError("SharedEvidence.result() before start() or after abort()")
             ev = self.evidence
             return _vectorized(ev.grid, ev.poses, self.config, ev.seconds)
         self._thread.join()

@@ -35,7 +35,7 @@ import numpy as np
 
 from .errors import InputError
 from .io import read_json
-from .schemas import validate
+from .schemas import validate_file
 
 __all__ = ["BDD_ID", "BddInfo", "check_info_matches", "find_info", "info_candidates", "read_info"]
 
@@ -143,7 +143,7 @@ def read_info(path: str | os.PathLike) -> BddInfo:
     """Read and validate an info JSON; ``InputError`` with the JSON path when malformed."""
     path = Path(path)
     obj = read_json(path, what="info JSON", allow_nan=True)
-    validate("bdd_info", obj, path)
+    validate_file("bdd_info", obj, path)
     source = "locations"
     items = obj.get("locations") or []
     if not items and obj.get("gps"):

@@ -46,6 +46,7 @@ import cv2
 import numpy as np
 
 from .geometry import PixelmapGrid, image_from_ego_ground, transform_points, unproject_to_ground, world_from_ego
+from .video import threads_per_clip
 
 SOURCE_NONE = 65535
 
@@ -310,7 +311,7 @@ class _Prefetch:
 
     _DONE = object()
 
-    def __init__(self, frames: Iterable, depth: int = 48):
+    def __init__(self, frames: Iterable, depth: int = 160):
         self._q: queue.Queue = queue.Queue(maxsize=depth)
         self._stop = threading.Event()
         self._err: list[BaseException] = []
@@ -464,6 +465,8 @@ def build_mosaic(
     mosaic = TiledMosaic(cfg.resolution, cfg.tile)
     G = mosaic.grid_from_world()
     fp = ipm_footprint(K, cam_from_ego, image_size[0], image_size[1], hood_rows, cfg)
+    if threads_per_clip() == 1:
+        prefetch = False
     pre = _Prefetch(frames) if prefetch else None  # decoding starts while ownership is planned
     try:
         owned = plan_ownership(mosaic, poses, indices, fp)
@@ -497,8 +500,9 @@ def write_mosaic(mosaic: TiledMosaic, png_path, source_path) -> PixelmapGrid:
     grid = mosaic.grid()
     with atomic_path(png_path) as tmp_img, atomic_path(source_path) as tmp_src:
         with open(tmp_img, "wb") as fi, open(tmp_src, "wb") as fs:
-            wi = PngStreamWriter(fi, grid.width, grid.height, 3, np.uint8)
-            ws = PngStreamWriter(fs, grid.width, grid.height, 1, np.uint16)
+            n = 1 if threads_per_clip() == 1 else 2
+            wi = PngStreamWriter(fi, grid.width, grid.height, 3, np.uint8, threads=n)
+            ws = PngStreamWriter(fs, grid.width, grid.height, 1, np.uint16, threads=n)
             for bgr, src in mosaic.strips():
                 wi.write(bgr)
                 ws.write(src)
@@ -605,9 +609,21 @@ def run_stage(clip, config: PixelmapConfig = PixelmapConfig(), force: bool = Fal
         want = frame_consumer.rows(W, H) if hasattr(frame_consumer, "rows") else (0, H)
         if want is not None:
             rows = [min(rows[0], want[0]), max(rows[1], want[1])]
-    with VideoReader(video, frame_count=n) as v:  # only the rows below the horizon are converted
-        mosaic = build_mosaic(v.iter_bands(tuple(rows), 0, n, config.frame_step), poses, cal.K, cal.camera_from_ego,
-                              hood, config, on_frame=lambda i: bar.update(1), image_size=(W, H), consume=frame_consumer)
+    # the pass runs its own threads (decoding, sampling, the consumer's detection): OpenCV's
+    # pool on top of them only adds synchronisation (measured: ~10 % more CPU time)
+    cv_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with VideoReader(video, frame_count=n) as v:  # only the rows below the horizon are converted
+            mosaic = build_mosaic(v.iter_bands(tuple(rows), 0, n, config.frame_step), poses, cal.K,
+                                  cal.camera_from_ego, hood, config, on_frame=lambda i: bar.update(1),
+                                  image_size=(W, H), consume=frame_consumer)
+    except BaseException:
+        if frame_consumer is not None and hasattr(frame_consumer, "abort"):
+            frame_consumer.abort()
+        raise
+    finally:
+        cv2.setNumThreads(cv_threads)
     bar.close()
     if frame_consumer is not None and hasattr(frame_consumer, "finish"):
         frame_consumer.finish()  # e.g. the elements vectorize while the PNGs are written

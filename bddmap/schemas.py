@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 from pathlib import Path
 
 import jsonschema
@@ -40,7 +41,8 @@ def schema(kind: str) -> dict:
 def _validator(kind: str):
     s = schema(kind)
     cls = jsonschema.validators.validator_for(s)
-    cls.check_schema(s)
+    # the shipped schemas are checked against the metaschema by tests/test_schemas.py,
+    # not at every process start (~10 ms a schema)
     return cls(s, format_checker=cls.FORMAT_CHECKER)
 
 
@@ -58,3 +60,35 @@ def validate(kind: str, obj, path=None) -> None:
     if probs:
         more = f" (and {len(probs) - 1} more)" if len(probs) > 1 else ""
         raise InputError(f"does not match the {kind} schema: {probs[0]}{more}", path)
+
+
+#: files this process validated (or wrote after validating): (real path, size, mtime_ns, inode) -> kind
+_VALID_FILES: dict[tuple, str] = {}
+
+
+def _file_key(path) -> tuple | None:
+    try:
+        st = os.stat(path)
+    except (OSError, TypeError):
+        return None
+    return (os.path.realpath(path), st.st_size, st.st_mtime_ns, st.st_ino)
+
+
+def validate_file(kind: str, obj, path) -> None:
+    """``validate`` for ``obj`` just read from the file ``path``, skipped when this process
+    has already validated that very file (same size, modification time and inode): a
+    clip's pipeline reads trajectory.json and its siblings several times (~0.3 s of a
+    40 s clip's build-pixelmap otherwise)."""
+    key = _file_key(path)
+    if key is not None and _VALID_FILES.get(key) == kind:
+        return
+    validate(kind, obj, path)
+    if key is not None:
+        _VALID_FILES[key] = kind
+
+
+def remember_valid(kind: str, path) -> None:
+    """Record that the file just written at ``path`` holds a validated ``kind`` document."""
+    key = _file_key(path)
+    if key is not None:
+        _VALID_FILES[key] = kind

@@ -57,7 +57,7 @@ from .clipdir import ClipDir
 from .errors import InputError, RejectedClip
 from .geometry import GeoOrigin, wrap_angle, yaw_from_course
 from .info import BddInfo, read_info
-from .schemas import validate
+from .schemas import remember_valid, validate, validate_file
 
 __all__ = [
     "REASONS",
@@ -669,7 +669,7 @@ class StageResult:
 def load_trajectory(clip: ClipDir) -> Trajectory:
     """Read and validate ``trajectory.json`` of a clip folder."""
     d = clip.load_json("trajectory")
-    validate("trajectory", d, clip.path("trajectory"))
+    validate_file("trajectory", d, clip.path("trajectory"))
     bad = [k for k, v in d["frames"].items() if len(v) != d["frame_count"]]
     if bad:
         raise InputError(f"frames.{bad[0]} has {len(d['frames'][bad[0]])} values, not frame_count = {d['frame_count']}",
@@ -707,6 +707,7 @@ def run_stage(clip: ClipDir, config: TrajectoryConfig = TrajectoryConfig(), forc
     record = clip.make_record(STAGE, stage_cfg, inputs)
     validate("trajectory", {**obj, "produced_by": record}, clip.path("trajectory"))
     clip.save_json("trajectory", obj, record, indent=None)
+    remember_valid("trajectory", clip.path("trajectory"))
     clear_rejection(clip, STAGE)
     clip.save_report(
         STAGE,

@@ -26,6 +26,7 @@ Example:
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -210,6 +211,19 @@ def count_frames(path: str | os.PathLike, expected: int = 0, quiet: bool = True)
     return n
 
 
+def threads_per_clip() -> int:
+    """``$BDDMAP_THREADS``: 0 (default) = a clip's passes use what they can (decoder
+    threads, decoding beside mapping, parallel PNG deflate); 1 = everything in one thread,
+    as ``build-dataset``'s pool workers run (the pool is the parallelism)."""
+    try:
+        return max(0, int(os.environ.get("BDDMAP_THREADS", "0")))
+    except ValueError:
+        return 0
+
+
+#: most frames ``iter_bands`` keeps for reuse (beyond that it allocates)
+_BAND_POOL = 256
+
 #: pixel formats ``VideoReader.iter_bands`` converts itself (8-bit 4:2:0; "j" = full range)
 _BAND_PIX_FMTS = ("yuv420p", "yuvj420p")
 
@@ -222,11 +236,28 @@ def _iter_bands_av(path: Path, band: tuple[int, int], start: int, stop: int, ste
     r0, r1 = band
     h = r1 - r0
     lut = None
+    pool: list[np.ndarray] = []
+
+    def free_frame() -> np.ndarray:
+        # Frames are recycled once nobody references them (nor a view of them): zeroing a
+        # new 1280x720 frame per decoded frame costs more than converting its band.
+        for b in pool:
+            if sys.getrefcount(b) <= 3:  # the pool, this loop's name, getrefcount's argument
+                b.flags.writeable = True
+                return b
+        b = np.zeros((H, W, 3), np.uint8)
+        if len(pool) < _BAND_POOL:
+            pool.append(b)
+        return b
+
     i = -1
     try:
         with av.open(str(path)) as c:
             st = c.streams.video[0]
             st.thread_type = "AUTO"
+            n_threads = threads_per_clip()
+            if n_threads:
+                st.thread_count = n_threads
             full_range = st.codec_context.pix_fmt == "yuvj420p" or st.codec_context.color_range == 2
             if full_range:  # JPEG range -> video range, so OpenCV's conversion applies
                 lut_y = np.round(16 + np.arange(256) * 219 / 255).astype(np.uint8)
@@ -251,9 +282,11 @@ def _iter_bands_av(path: Path, band: tuple[int, int], start: int, stop: int, ste
                 if lut is not None:
                     cv2.LUT(buf[:ny], lut[0], dst=buf[:ny])
                     cv2.LUT(buf[ny:], lut[1], dst=buf[ny:])
-                frame = np.zeros((H, W, 3), np.uint8)
+                frame = free_frame()
                 cv2.cvtColor(buf.reshape(-1, W), cv2.COLOR_YUV2BGR_I420, dst=frame[r0:r1])
+                frame.flags.writeable = False  # the rows outside the band must stay 0 for reuse
                 yield i, frame
+                del frame
     except av.FFmpegError as e:
         raise InputError(f"frame {i + 1} does not decode ({_ffmpeg_reason(e)})", path) from None
     if i + 1 < stop:
@@ -360,6 +393,9 @@ class VideoReader:
         converted with OpenCV's BT.601 conversion (full-range video is first mapped to
         video range), which differs from ``read``'s swscale conversion by at most a few
         grey levels.  Rotated or non-4:2:0 videos get whole frames from ``iter_frames``.
+        The frames are read-only, and a frame's memory is reused once nothing refers to
+        it any more (nor to a view of it): keep a frame (or ``frame.copy()``) as long as
+        you need it, it is never changed under you.
         """
         band = self.band_rows(rows)
         stop = self.frame_count if stop is None else min(int(stop), self.frame_count)

@@ -72,6 +72,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--scenario", default="mixed")
     ap.add_argument("--workdir", type=Path, default=None, help="keep the clip here (default: a temp folder)")
+    ap.add_argument("--repeat", type=int, default=3, help="alternate (a) and (b) this many times; medians (default 3)")
     args = ap.parse_args()
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_pixelmap_"))
     bddmap = [sys.executable, "-m", "bddmap"]
@@ -81,15 +82,21 @@ def main() -> int:
     video = next((work / "videos").glob("*.mov"))
     cid = video.stem
 
-    t_dec, n = decode_only(video)
-    t0 = time.perf_counter()
-    r = subprocess.run(bddmap + ["build-pixelmap", str(video), "--force", "--quiet"], capture_output=True, text=True)
-    t_build = time.perf_counter() - t0
+    decs, builds = [], []
+    for _ in range(max(1, args.repeat)):
+        t_dec, n = decode_only(video)
+        t0 = time.perf_counter()
+        r = subprocess.run(bddmap + ["build-pixelmap", str(video), "--force", "--quiet"], capture_output=True, text=True)
+        decs.append(t_dec)
+        builds.append(time.perf_counter() - t0)
+    t_dec, t_build = float(np.median(decs)), float(np.median(builds))
     rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    print(f"clip: {video} ({n} frames, {args.size})")
-    print(f"(a) decode only     : {t_dec:6.2f} s  {n / t_dec:7.1f} fps")
+    print(f"clip: {video} ({n} frames, {args.size}); medians of {len(decs)} alternating runs")
+    print(f"(a) decode only     : {t_dec:6.2f} s  {n / t_dec:7.1f} fps   (runs: {', '.join(f'{x:.2f}' for x in decs)})")
+    pair = sorted(b / a for a, b in zip(decs, builds))
     print(f"(b) build-pixelmap  : {t_build:6.2f} s  {n / t_build:7.1f} fps   ratio b/a = {t_build / t_dec:.2f}"
-          f"   peak RSS {rss_mb:.0f} MB")
+          f"   peak RSS {rss_mb:.0f} MB   (runs: {', '.join(f'{x:.2f}' for x in builds)})")
+    print(f"    ratio per (a, b) pair: median {float(np.median(pair)):.2f}, range {pair[0]:.2f}-{pair[-1]:.2f}")
     print("    " + (r.stdout.strip() or r.stderr.strip()))
 
     truth = load_annotation(work / "truth" / cid / "map.json")

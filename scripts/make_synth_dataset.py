@@ -105,6 +105,10 @@ def main() -> int:
     ap.add_argument("--noise", default="0,0.1,0.5")
     ap.add_argument("--class-weight", default="1,3,3,3",
                     help="fusion cross-entropy class weights (as the frontend's; the paper uses none)")
+    ap.add_argument("--pose-noise", type=float, default=0.5,
+                    help="fusion training pose-noise augmentation sigma (bddmap train --pose-noise; the paper: 0)")
+    ap.add_argument("--keep-frontend", action="store_true",
+                    help="reuse DATASET/checkpoints/frontend.pt when it exists (train only the fusion)")
     ap.add_argument("--skip-train", action="store_true", help="only Overwrite and Maxpool (no NeMO) in the benchmark")
     args = ap.parse_args()
     if args.full:
@@ -134,14 +138,16 @@ def main() -> int:
     print(f"annotations from the truth written for {n_ann} clips")
     methods = "overwrite,maxpool"
     extra = []
-    if not args.skip_train:
-        sh("train", ds, "--stage", "frontend", "--minutes", args.frontend_minutes, "--threads", 1, "--quiet")
-        sh("train", ds, "--stage", "fusion", "--minutes", args.fusion_minutes, "--threads", 1,
-           "--class-weight", args.class_weight, "--quiet")
-        methods += ",nemo"
-        extra = ["--checkpoint", ds / "checkpoints" / "fusion.pt"]
+    frontend = ds / "checkpoints" / "frontend.pt"
+    if args.keep_frontend and frontend.is_file():
+        print(f"keeping the frontend {frontend}")
     else:
         sh("train", ds, "--stage", "frontend", "--minutes", args.frontend_minutes, "--threads", 1, "--quiet")
+    if not args.skip_train:
+        sh("train", ds, "--stage", "fusion", "--minutes", args.fusion_minutes, "--threads", 1,
+           "--class-weight", args.class_weight, "--pose-noise", args.pose_noise, "--quiet")
+        methods += ",nemo"
+        extra = ["--checkpoint", ds / "checkpoints" / "fusion.pt"]
     sh("benchmark", ds, "--split", "val", "--methods", methods, "--noise", args.noise,
        "--frontend", ds / "checkpoints" / "frontend.pt", *extra, "--quiet")
     print((ds / "benchmark" / "results.md").read_text())

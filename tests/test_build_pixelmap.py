@@ -62,9 +62,10 @@ def test_info_of_another_clip(clip_src, synth_clip, tmp_path, capsys):
 
 def _finals_valid(clip):
     """Every final-named file in the clip folder is complete (JSON parses, PNG decodes)."""
-    for p in list(clip.glob("*.json")) + list((clip / "reports").glob("*.json")):
+    final = lambda paths: [p for p in paths if not p.name.startswith(".")]  # noqa: E731 (not the ".*.tmp*" temps)
+    for p in final(list(clip.glob("*.json")) + list((clip / "reports").glob("*.json"))):
         json.loads(p.read_text())
-    for p in clip.glob("*.png"):
+    for p in final(clip.glob("*.png")):
         assert cv2.imread(str(p), cv2.IMREAD_UNCHANGED) is not None, p
 
 

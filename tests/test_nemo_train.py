@@ -115,3 +115,32 @@ def test_wrong_stage_or_config_fails_cleanly(ds, tiny_frontend, tmp_path, capsys
     net = IpmFrontend(TINY)
     save_frontend(tmp_path / "t.pt", net, {"x": 1})
     assert load_frontend(tmp_path / "t.pt")[1] == {"x": 1}
+
+
+def test_pose_noise_augmentation(ds, tiny_frontend, tmp_path, capsys):
+    import torch
+
+    from bddmap.nemo.train import noisy_poses
+
+    g = torch.Generator().manual_seed(0)
+    poses = torch.zeros(400, 4, 3, dtype=torch.float64)
+    d = noisy_poses(poses, 0.5, g) - poses
+    # s ~ U(0, 0.5) per clip, then N(0, s): the mean square is E[s^2] = 0.5^2 / 3
+    assert abs(float((d[..., :2] ** 2).mean()) - 0.25 / 3) < 0.01
+    assert abs(float((torch.rad2deg(d[..., 2]) ** 2).mean()) - 0.25 / 3) < 0.01
+    per_clip = d[..., 0].std(1)  # the level varies between clips
+    assert float(per_clip.min()) < 0.1 < 0.35 < float(per_clip.max())
+    assert torch.equal(noisy_poses(poses, 0.0, g), poses)
+    out = tmp_path / "noisy.pt"
+    argv = ["train", str(ds), "--stage", "fusion", "--frontend", str(tiny_frontend.checkpoint), "--epochs", "1",
+            "--pose-noise", "0.3", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    assert load_fusion(out)[1]["pose_noise"] == 0.3
+    for bad in (["--pose-noise", "-1"], ["--pose-noise", "nan"]):
+        with pytest.raises(SystemExit) as e:
+            main(["train", str(ds), "--stage", "fusion", *bad])
+        assert e.value.code == 2
+    rc = main(["train", str(ds), "--stage", "frontend", "--pose-noise", "0.2", "--epochs", "1", "--quiet",
+               "--out", str(tmp_path / "f.pt")])
+    assert rc == 1 and "belong to --stage fusion" in capsys.readouterr().err

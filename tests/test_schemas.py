@@ -43,3 +43,26 @@ def test_annotation_schema_accepts_and_rejects():
     bad["elements"][0]["class_id"] = 1
     with pytest.raises(InputError):  # a crossing must be a polygon
         schemas.validate("annotation", bad)
+
+
+def test_validate_file_skips_only_an_unchanged_file(tmp_path, monkeypatch):
+    import time
+
+    from bddmap.io import write_json
+
+    p = tmp_path / "x.json"
+    calls = []
+    real = schemas.validate
+    monkeypatch.setattr(schemas, "validate", lambda kind, obj, path=None: (calls.append(kind), real(kind, obj, path)))
+    write_json(p, {"a": 1})
+    schemas.remember_valid("lanes", p)
+    schemas.validate_file("lanes", {"a": 1}, p)  # written and validated by this process: not again
+    assert calls == []
+    time.sleep(0.01)
+    write_json(p, {"a": 2})  # changed on disk (another process, an editor): validated again
+    with pytest.raises(InputError):
+        schemas.validate_file("lanes", {"a": 2}, p)
+    assert calls == ["lanes"]
+    schemas.remember_valid("clip", p)  # a file known as another kind is not taken as checked
+    with pytest.raises(InputError):
+        schemas.validate_file("lanes", {"a": 2}, p)

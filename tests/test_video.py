@@ -159,3 +159,17 @@ def test_bands_of_a_truncated_video_are_one_clear_error(tmp_path):
                 pass
     msg = str(e.value)
     assert str(bad) in msg and "\n" not in msg and "does not decode" in msg
+
+
+def test_band_frames_are_recycled_only_when_released(tmp_path):
+    path = write_test_video(tmp_path / "t.mov", n_frames=12, frame_fn=_textured)
+    with VideoReader(path) as v:
+        kept = list(v.iter_bands((10, 30)))  # every frame held: none may be reused
+        assert len({id(f) for _, f in kept}) == 12
+        views = [f[10:30] for _, f in v.iter_bands((10, 30))]  # a view holds its frame too
+        for (_, f), w in zip(kept, views):
+            assert np.array_equal(f[10:30], w)
+        ids = {id(f) for _, f in v.iter_bands((10, 30))}  # nothing held: a few buffers serve all
+        assert len(ids) <= 3
+        _, f = next(iter(v.iter_bands((10, 30))))
+        assert not f.flags.writeable
