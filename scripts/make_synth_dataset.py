@@ -105,8 +105,9 @@ def main() -> int:
     ap.add_argument("--noise", default="0,0.1,0.5")
     ap.add_argument("--class-weight", default="1,3,3,3",
                     help="fusion cross-entropy class weights (as the frontend's; the paper uses none)")
-    ap.add_argument("--pose-noise", type=float, default=0.5,
-                    help="fusion training pose-noise augmentation sigma (bddmap train --pose-noise; the paper: 0)")
+    ap.add_argument("--pose-noise", type=float, default=0.0,
+                    help="fusion training pose-noise augmentation sigma (bddmap train --pose-noise; default 0 as the "
+                         "paper; 0.5 gains ~1.5 points at benchmark noise 0.5 and loses up to 2 at noise 0)")
     ap.add_argument("--keep-frontend", action="store_true",
                     help="reuse DATASET/checkpoints/frontend.pt when it exists (train only the fusion)")
     ap.add_argument("--skip-train", action="store_true", help="only Overwrite and Maxpool (no NeMO) in the benchmark")

@@ -103,6 +103,44 @@ def test_untrained_nemo_with_the_overwrite_prior_is_overwrite(frame):
     assert (plain.to_probs(c.logits).argmax(1)[o] != b.logits.argmax(1)[o]).float().mean() > 0.2
 
 
+def test_untrained_nemo_with_the_gated_prior_blends_history_and_frame():
+    """prior "gated": fused probabilities = (1 - g) p_hist + g p_cur with g = sigmoid(GATE_INIT) at the start."""
+    from bddmap.nemo.model import FuserBase
+
+    class Blend(FuserBase):  # the rule written out, on probabilities
+        def __init__(self, g):
+            super().__init__()
+            self.g = g
+
+        def combine(self, hist, hist_obs, cur, cur_mask):
+            p = cur.clamp_min(NeMO.PRIOR_FLOOR)
+            p = p / p.sum(1, keepdim=True)
+            f = torch.where((hist_obs > 0.5)[:, None], (1 - self.g) * hist + self.g * p, p)
+            return torch.where(cur_mask[:, None], f.clamp_min(NeMO.PRIOR_FLOOR), hist)
+
+    torch.manual_seed(0)
+    bev, poses, masks = clip()
+    nemo = NeMO(preset("cpu", prior="gated")).eval()
+    g = float(torch.sigmoid(torch.tensor(NeMO.GATE_INIT)))
+    plane = nemo.plane_for(poses, G, 40, 48)
+    with torch.no_grad():
+        a = nemo.forward_clip(bev, poses, plane, G, masks)
+        b = Blend(g).forward_clip(bev, poses, plane, G, masks)
+    o = a.observed
+    pa = nemo.to_probs(a.logits).permute(0, 2, 3, 1)[o]
+    pb = b.logits.permute(0, 2, 3, 1)[o]
+    pb = pb / pb.sum(-1, keepdim=True)
+    assert ((pa - pb).abs().max(-1).values < 1e-4).float().mean() > 0.97
+    # and the gate is learned: every parameter gets a gradient after a step
+    m = NeMO(preset("cpu", prior="gated")).train()
+    opt = torch.optim.SGD(m.parameters(), lr=0.1)
+    for _ in range(2):
+        opt.zero_grad()
+        m.loss(m.forward_clip(bev, poses, plane, G, masks), torch.randint(0, 4, (2, 40, 48))).backward()
+        opt.step()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in m.parameters())
+
+
 def test_tiny_training_lowers_loss():
     torch.manual_seed(0)
     m = NeMO(preset("cpu"))

@@ -45,7 +45,8 @@ class NemoConfig:
     block_channels: int = 32  # output channels of the first LSTM block's MLP (input of the second)
     supervision: str = "many_to_one"  # "many_to_one" (paper) or "many_to_many" (ablation)
     prior: str = "none"  # "none" (paper): logits = fusion; "overwrite": logits = fusion + log(current frame), zero-initialised
-    # last layer, so an untrained NeMO is exactly Overwrite and training learns corrections to it
+    # last layer, so an untrained NeMO is exactly Overwrite and training learns corrections to it; "gated": logits =
+    # fusion + log((1 - g) p_hist + g p_cur), g a learned per-cell gate (one more fusion output), starting at 0.88
     # --- big map
     map_resolution: float | None = None  # metres per map cell; None = the bev grid's resolution
     tile: int = 64  # tile side (cells) of the stream's big map
@@ -64,8 +65,8 @@ class NemoConfig:
         need(self.fusion_frame in ("world", "ego"), f"fusion_frame must be 'world' or 'ego', not {self.fusion_frame!r}")
         need(self.conv_mode in ("conv2d", "conv1d", "none"), f"conv_mode must be conv2d/conv1d/none, not {self.conv_mode!r}")
         need(self.supervision in ("many_to_one", "many_to_many"), f"bad supervision {self.supervision!r}")
-        need(self.prior in ("none", "overwrite"), f"prior must be 'none' or 'overwrite', not {self.prior!r}")
-        need(self.prior == "none" or self.input_kind == "probs", "prior 'overwrite' needs input_kind 'probs'")
+        need(self.prior in ("none", "overwrite", "gated"), f"prior must be none/overwrite/gated, not {self.prior!r}")
+        need(self.prior == "none" or self.input_kind == "probs", f"prior {self.prior!r} needs input_kind 'probs'")
         need(self.lsa_pos in ("sine", "learned"), f"lsa_pos must be 'sine' or 'learned', not {self.lsa_pos!r}")
         need(self.lsa_kernel % 2 == 1 and self.lsa_kernel >= 1, "lsa_kernel must be odd")
         need(self.smooth_kernel % 2 == 1, "smooth_kernel must be odd")

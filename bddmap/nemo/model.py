@@ -270,11 +270,14 @@ class NeMO(FuserBase):
         )
         self.fusion = HomoGridFusion(cfg)
         self.halo = self.fusion.halo if self.frame == "world" else 0
-        if cfg.prior == "overwrite":  # start as Overwrite: LSA passes its input, the fusion's correction is 0
+        if cfg.prior != "none":  # start at the prior: LSA passes its input, the fusion's correction is 0
             zero = [self.fusion.block2.mlp[-1]] + ([self.lsa.out_proj] if self.lsa is not None and cfg.lsa_residual else [])
             for layer in zero:
                 nn.init.zeros_(layer.weight)
                 nn.init.zeros_(layer.bias)
+            if cfg.prior == "gated":
+                with torch.no_grad():
+                    self.fusion.block2.mlp[-1].bias[cfg.num_classes] = self.GATE_INIT
 
     def prepare(self, bev, mask):
         x = bev * mask[:, None].to(bev.dtype)
@@ -291,13 +294,22 @@ class NeMO(FuserBase):
         hist_in = torch.cat([h * obs, obs], 1)
         cur_in = torch.cat([cur * m, m], 1)
         fused = self.fusion(torch.stack([hist_in, cur_in], 1), cells=cur_mask)
-        if self.cfg.prior == "overwrite":  # residual on the current frame's log-probabilities
-            p = cur.clamp(self.PRIOR_FLOOR, 1.0)
-            fused = fused + torch.log(p / p.sum(1, keepdim=True)) * m
-        return fused
+        if self.cfg.prior == "none":
+            return fused
+        p = cur.clamp(self.PRIOR_FLOOR, 1.0)
+        p = p / p.sum(1, keepdim=True)
+        if self.cfg.prior == "gated":  # a learned per-cell blend of the history and the frame
+            nc = self.num_classes
+            g = torch.sigmoid(fused[:, nc : nc + 1])
+            ph = torch.softmax(hist, 1) if self.cfg.input_kind == "probs" else hist
+            p = torch.where(obs > 0.5, (1 - g) * ph + g * p, p).clamp_min(self.PRIOR_FLOOR)
+            fused = fused[:, :nc]
+        return fused + torch.log(p) * m  # residual on the prior's log-probabilities
 
-    #: probability floor of the ``overwrite`` prior (log 1e-3 = -6.9: a confident but finite vote)
+    #: probability floor of the priors (log 1e-3 = -6.9: a confident but finite vote)
     PRIOR_FLOOR = 1e-3
+    #: initial gate logit of the ``gated`` prior: sigmoid(2) = 0.88, close to Overwrite
+    GATE_INIT = 2.0
 
     def to_probs(self, state):
         return torch.softmax(state, 1)
