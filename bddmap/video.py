@@ -379,7 +379,8 @@ class VideoReader:
         """The rows ``iter_bands`` fills for the wanted ``rows`` = (first, last + 1), or None
         when it would decode whole frames (rotated video or not 4:2:0 8-bit)."""
         r0, r1 = max(0, int(rows[0])), min(self.meta.height, int(rows[1]))
-        if self.rotation != 0 or self.meta.pix_fmt not in _BAND_PIX_FMTS or self.meta.coded_width % 2:
+        if (self.rotation != 0 or self.meta.pix_fmt not in _BAND_PIX_FMTS or self.meta.coded_width % 2
+                or self.meta.coded_height % 2):
             return None
         return r0 - r0 % 2, min(self.meta.height, r1 + r1 % 2)
 
