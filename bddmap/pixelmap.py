@@ -86,11 +86,6 @@ class Owned:
         cols = np.concatenate([tc * T + f % T for (_, tc), f in zip(self.keys, self.flats)])
         return rows, cols
 
-    def box(self) -> tuple[int, int, int, int]:
-        """Bounding box (r_lo, r_hi, c_lo, c_hi), inclusive."""
-        rows, cols = self.grid_rc()
-        return int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
-
 
 class TiledMosaic:
     """A sparse BGR + source-index raster on the global grid of resolution ``r``.
@@ -424,9 +419,8 @@ def sample_owned(frame: np.ndarray, grid_from_ego: np.ndarray, fp: IpmFootprint,
     h = crop_from_grid
     x, y = cols.astype(np.float64), rows.astype(np.float64)
     w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
-    mx = np.empty(n + pad, np.float32)
+    mx = np.zeros(n + pad, np.float32)  # the padding samples pixel (0, 0) and is dropped
     my = np.zeros(n + pad, np.float32)
-    mx[n:] = 0
     mx[:n] = (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / w
     my[:n] = (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / w
     shape = (-1, min(_REMAP_ROW, n + pad))

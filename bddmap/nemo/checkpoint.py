@@ -63,31 +63,42 @@ def save_checkpoint(path: str | os.PathLike, model: NeMO, meta: dict | None = No
     return Path(path)
 
 
-def _read(path: Path) -> tuple[NemoConfig, dict, dict]:
+def read_verified(path: Path, fmt: str, what: str, config_cls, not_found: str = "checkpoint not found",
+                  wrong: dict | None = None):
+    """(config, state_dict, meta) of a bddmap checkpoint file of format ``fmt``, after the checks
+    every checkpoint gets (weights-only load, format, fields, tensors only, digest, config);
+    any problem is one ``InputError`` naming ``what`` ("NeMO", "frontend").  ``wrong``:
+    {another known format: its message}."""
     if not path.is_file():
-        raise InputError("checkpoint not found", path)
+        raise InputError(not_found, path)
     try:
         with warnings.catch_warnings():  # foreign files make the weights-only unpickler warn before it refuses
             warnings.simplefilter("ignore")
             blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # zip errors, unpickling refusals, truncation...
-        raise InputError(f"not a readable NeMO checkpoint ({_one_line(e)})", path) from None
-    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
-        got = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
-        raise InputError(f"not a NeMO checkpoint (format {got!r}, expected {FORMAT!r})", path)
+        raise InputError(f"not a readable {what} checkpoint ({_one_line(e)})", path) from None
+    got = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
+    if wrong and got in wrong:
+        raise InputError(wrong[got], path)
+    if got != fmt:
+        raise InputError(f"not a {what} checkpoint (format {got!r}, expected {fmt!r})", path)
     config, meta, state, digest = (blob.get(k) for k in ("config", "meta", "state_dict", "digest"))
     if not (isinstance(config, str) and isinstance(meta, str) and isinstance(state, dict) and isinstance(digest, str)):
-        raise InputError("NeMO checkpoint is missing config, meta, state_dict or digest", path)
+        raise InputError(f"{what} checkpoint is missing config, meta, state_dict or digest", path)
     if not all(isinstance(k, str) and torch.is_tensor(v) for k, v in state.items()):
-        raise InputError("NeMO checkpoint state_dict holds non-tensor entries", path)
-    if _digest(FORMAT, config, meta, state) != digest:
-        raise InputError("NeMO checkpoint is corrupt or was modified (digest mismatch)", path)
+        raise InputError(f"{what} checkpoint state_dict holds non-tensor entries", path)
+    if _digest(fmt, config, meta, state) != digest:
+        raise InputError(f"{what} checkpoint is corrupt or was modified (digest mismatch)", path)
     try:
-        cfg = NemoConfig.from_json(config)
+        cfg = config_cls.from_json(config)
         meta_d = json.loads(meta)
     except (ValueError, TypeError) as e:
-        raise InputError(f"NeMO checkpoint has an invalid config ({_one_line(e)})", path) from None
+        raise InputError(f"{what} checkpoint has an invalid config ({_one_line(e)})", path) from None
     return cfg, state, meta_d
+
+
+def _read(path: Path) -> tuple[NemoConfig, dict, dict]:
+    return read_verified(path, FORMAT, "NeMO", NemoConfig)
 
 
 def _config_diff(a: NemoConfig, b: NemoConfig) -> str:

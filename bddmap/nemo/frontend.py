@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import json
 import os
-import warnings
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
@@ -50,7 +49,7 @@ from ..errors import InputError
 from ..geometry import BevGrid
 from ..io import atomic_path
 from .checkpoint import FORMAT as FUSION_FORMAT
-from .checkpoint import _digest, _one_line
+from .checkpoint import _digest, read_verified
 from .data import IpmSpec
 
 __all__ = ["FORMAT", "FRONTEND_PRESETS", "FrontendConfig", "IpmFrontend", "frontend_preset", "load_frontend",
@@ -225,31 +224,9 @@ def save_frontend(path: str | os.PathLike, model: IpmFrontend, meta: dict | None
 def load_frontend(path: str | os.PathLike, expected: FrontendConfig | None = None) -> tuple[IpmFrontend, dict]:
     """The frontend stored at ``path``: (model in eval mode, meta); ``InputError`` on any problem."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError("frontend checkpoint not found", path)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise InputError(f"not a readable frontend checkpoint ({_one_line(e)})", path) from None
-    fmt = blob.get("format") if isinstance(blob, dict) else None
-    if fmt == FUSION_FORMAT:
-        raise InputError("this is a NeMO fusion checkpoint (stage fusion), not a frontend checkpoint", path)
-    if fmt != FORMAT:
-        raise InputError(f"not a frontend checkpoint (format {fmt!r}, expected {FORMAT!r})", path)
-    config, meta, state, digest = (blob.get(k) for k in ("config", "meta", "state_dict", "digest"))
-    if not (isinstance(config, str) and isinstance(meta, str) and isinstance(state, dict) and isinstance(digest, str)):
-        raise InputError("frontend checkpoint is missing config, meta, state_dict or digest", path)
-    if not all(isinstance(k, str) and torch.is_tensor(v) for k, v in state.items()):
-        raise InputError("frontend checkpoint state_dict holds non-tensor entries", path)
-    if _digest(FORMAT, config, meta, state) != digest:
-        raise InputError("frontend checkpoint is corrupt or was modified (digest mismatch)", path)
-    try:
-        cfg = FrontendConfig.from_json(config)
-        meta_d = json.loads(meta)
-    except (ValueError, TypeError) as e:
-        raise InputError(f"frontend checkpoint has an invalid config ({_one_line(e)})", path) from None
+    cfg, state, meta_d = read_verified(
+        path, FORMAT, "frontend", FrontendConfig, not_found="frontend checkpoint not found",
+        wrong={FUSION_FORMAT: "this is a NeMO fusion checkpoint (stage fusion), not a frontend checkpoint"})
     if expected is not None and cfg != expected:
         da, db = cfg.to_dict(), expected.to_dict()
         diff = ", ".join(f"{k}: checkpoint {da[k]!r} vs expected {db[k]!r}" for k in da if da[k] != db[k])

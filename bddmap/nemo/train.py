@@ -124,6 +124,30 @@ class _Budget:
         return time.monotonic() >= self.deadline or self.steps >= self.max_steps
 
 
+def _end_epoch(history: list, epoch: int, train_loss: float, val: tuple, best: float, best_epoch: int, save):
+    """Record an epoch; when it is the best so far (val loss, else train loss) call
+    ``save(metrics)`` to keep its checkpoint.  Returns the new (best score, best epoch)."""
+    val_loss, val_iou = val
+    metrics = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "val_miou": val_iou}
+    history.append(metrics)
+    score = val_loss if val_loss is not None else train_loss
+    if score < best:
+        save(dict(metrics))
+        return score, epoch
+    return best, best_epoch
+
+
+def _result(stage: str, out: Path, data: NemoData, epoch: int, budget: "_Budget", train_loss: float, history: list,
+            best_epoch: int, t0: float, extra: dict) -> TrainResult:
+    """The :class:`TrainResult` of a finished training loop (the kept epoch's metrics)."""
+    if epoch == 0:
+        raise InputError("the time budget ended before the first training step", data.root)
+    data.close()
+    h = history[best_epoch - 1]
+    return TrainResult(stage, out, epoch, budget.steps, train_loss, h["val_loss"], h["val_miou"], best_epoch,
+                       time.perf_counter() - t0, history, extra)
+
+
 def _adam(model: torch.nn.Module, lr: float, weight_decay: float) -> torch.optim.Optimizer:
     return torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
 
@@ -219,19 +243,11 @@ def train_frontend(dataset, out=None, preset: str = "cpu", cfg: FrontendConfig |
                 break
         bar.close()
         train_loss = tot / max(n, 1)
-        val_loss, val_iou = _frontend_eval(net, val_loader) if val_loader is not None else (None, None)
-        history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "val_miou": val_iou})
-        score = val_loss if val_loss is not None else train_loss
-        if score < best:
-            best, best_epoch = score, epoch
-            save_frontend(out, net, {**meta_base, "epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
-                                     "val_miou": val_iou})
-    if epoch == 0:
-        raise InputError("the time budget ended before the first training step", data.root)
-    data.close()
-    h = history[best_epoch - 1]
-    return TrainResult("frontend", out, epoch, budget.steps, train_loss, h["val_loss"], h["val_miou"], best_epoch,
-                       time.perf_counter() - t0, history, {"what": what, "frames": len(train_ds)})
+        val = _frontend_eval(net, val_loader) if val_loader is not None else (None, None)
+        best, best_epoch = _end_epoch(history, epoch, train_loss, val, best, best_epoch,
+                                      lambda m: save_frontend(out, net, {**meta_base, **m}))
+    return _result("frontend", out, data, epoch, budget, train_loss, history, best_epoch, t0,
+                   {"what": what, "frames": len(train_ds)})
 
 
 # --------------------------------------------------------------------------- fusion: bev sources
@@ -437,19 +453,11 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
                 break
         bar.close()
         train_loss = tot / max(n, 1)
-        val_loss, val_iou = _fusion_eval(model, val_loader, grid, weight) if val_loader is not None else (None, None)
-        history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "val_miou": val_iou})
-        score = val_loss if val_loss is not None else train_loss
-        if score < best:
-            best, best_epoch = score, epoch
-            save_checkpoint(out, model, {**meta_base, "epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
-                                         "val_miou": val_iou})
-    if epoch == 0:
-        raise InputError("the time budget ended before the first training step", data.root)
-    data.close()
-    h = history[best_epoch - 1]
-    return TrainResult("fusion", out, epoch, budget.steps, train_loss, h["val_loss"], h["val_miou"], best_epoch,
-                       time.perf_counter() - t0, history, {"what": what, "clips": len(train_ds)})
+        val = _fusion_eval(model, val_loader, grid, weight) if val_loader is not None else (None, None)
+        best, best_epoch = _end_epoch(history, epoch, train_loss, val, best, best_epoch,
+                                      lambda m: save_checkpoint(out, model, {**meta_base, **m}))
+    return _result("fusion", out, data, epoch, budget, train_loss, history, best_epoch, t0,
+                   {"what": what, "clips": len(train_ds)})
 
 
 def noisy_poses(poses: torch.Tensor, sigma: float, gen: torch.Generator) -> torch.Tensor:
