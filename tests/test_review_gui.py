@@ -14,6 +14,7 @@ import os
 
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")  # before any Qt import
 
+import gc  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -42,6 +43,55 @@ def _own_qsettings(tmp_path_factory):
         QtCore.QSettings.setPath(fmt, QtCore.QSettings.UserScope, str(d))
 
 
+#: Windows the running test opened (``_add``); see ``_windows_die_in_teardown``.
+_OPENED: list = []
+
+
+def _add(qtbot, win):
+    qtbot.addWidget(win)
+    _OPENED.append(win)
+    return win
+
+
+@pytest.fixture(autouse=True)
+def _windows_die_in_teardown():
+    """Keep every window a test opens alive until Qt itself has deleted it in teardown.
+
+    pytest-qt holds its widgets only by weak reference, and a LabelMe window sits in
+    reference cycles: after the test function returns, Python's cyclic GC could free it
+    at any allocation, also inside the paint events pytest-qt still processes, deleting the
+    C++ widget under its own ``paintEvent`` (a segmentation fault in ``QPainter::save``,
+    seen in LabelMe's ``HTMLDelegate.paint``).  Not requesting ``qtbot`` makes this fixture
+    finish after pytest-qt has closed the windows and queued their ``deleteLater``: the
+    deferred deletions run here, then the Python wrappers go."""
+    gc.collect()
+    yield
+    if QtWidgets.QApplication.instance() is not None:
+        for w in _OPENED:
+            w.deleteLater()  # pytest-qt closed it; a second deleteLater is harmless
+        QtCore.QCoreApplication.sendPostedEvents(None, QtCore.QEvent.DeferredDelete)
+        QtWidgets.QApplication.processEvents()
+    _OPENED.clear()
+    gc.collect()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _gc_inside_paint():
+    """Run Python's cyclic GC inside every paint of LabelMe's label list, so that a window
+    left to the GC (the failure above) crashes every run instead of one in five."""
+    from labelme.widgets import label_list_widget as llw
+
+    paint = llw.HTMLDelegate.paint
+
+    def collecting_paint(self, painter, option, index):
+        gc.collect()
+        return paint(self, painter, option, index)
+
+    llw.HTMLDelegate.paint = collecting_paint
+    yield
+    llw.HTMLDelegate.paint = paint
+
+
 @pytest.fixture(scope="session")
 def artifacts(tmp_path_factory) -> Path:
     d = Path(os.environ.get("BDDMAP_TEST_ARTIFACTS") or tmp_path_factory.getbasetemp() / "review_artifacts")
@@ -57,8 +107,7 @@ def clip(tmp_path, reviewed_clip_dir):
 
 def _open(qtbot, clip, **limits) -> ReviewWindow:
     session = L.open_review(clip, **limits)
-    win = ReviewWindow(session)
-    qtbot.addWidget(win)
+    win = _add(qtbot, ReviewWindow(session))
     win.resize(1280, 800)
     win.show()
     qtbot.waitExposed(win)
@@ -338,8 +387,7 @@ def test_killed_session_is_recovered(qtbot, clip):
     win._pending = False
     again = L.open_review(clip)
     assert again.opened_from == "review/labelme.json" and any("recovered" in x for x in again.notes)
-    win2 = ReviewWindow(again)
-    qtbot.addWidget(win2)
+    win2 = _add(qtbot, ReviewWindow(again))
     assert len(win2._docks.label_list) == n and win2.pending  # closing it would save the recovered edits
     assert win2.save_annotation().ok
     assert len(load_annotation(clip / "annotation.json").elements) == n
