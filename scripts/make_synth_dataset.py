@@ -15,7 +15,7 @@
 
     .venv/bin/python scripts/make_synth_dataset.py --out runs/synth [--train 40 --val 8] [--full]
 
-Defaults: 40 training + 8 validation scenes of 20 s at 640x360 (about an hour
+Defaults: 40 training + 8 validation scenes of 20 s at 640x360 (39 min
 here with the default time budgets); ``--full`` makes BDD-sized clips (40 s at
 1280x720).  Every step is resumable: rerunning skips what is up to date.
 """
