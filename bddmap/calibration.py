@@ -1048,7 +1048,6 @@ def run_stage(clip, config: CalibrationConfig = CalibrationConfig(), lanes_path=
     is removed) and raised as ``RejectedClip``."""
     from .ingest import clear_rejection, load_manifest, record_rejection, source_paths
     from .lanes import load_lanes
-    from .schemas import remember_valid, validate
     from .trajectory import load_trajectory
 
     manifest = load_manifest(clip)
@@ -1076,9 +1075,7 @@ def run_stage(clip, config: CalibrationConfig = CalibrationConfig(), lanes_path=
         raise
     obj = cal.to_json(manifest["clip_id"])
     record = clip.make_record(STAGE, stage_cfg, inputs)
-    validate("calibration", {**obj, "produced_by": record}, clip.path("calibration"))
-    clip.save_json("calibration", obj, record)
-    remember_valid("calibration", clip.path("calibration"))
+    clip.save_json("calibration", obj, record, schema="calibration")
     clear_rejection(clip, STAGE)
     clip.save_report(
         STAGE,

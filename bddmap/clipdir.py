@@ -100,14 +100,26 @@ class ClipDir:
     def load_json(self, name: str) -> Any:
         return read_json(self.path(name), what=f"{FILES.get(name, name)}")
 
-    def save_json(self, name: str, obj: dict, record: dict | None = None, indent: int | None = 1) -> Path:
+    def save_json(self, name: str, obj: dict, record: dict | None = None, indent: int | None = 1,
+                  schema: str | None = None) -> Path:
         """Write ``obj`` (a dict) atomically, with ``produced_by`` = ``record`` when given.
 
-        ``indent=None`` writes one compact line (large per-frame arrays)."""
+        ``indent=None`` writes one compact line (large per-frame arrays).  ``schema``: the
+        whole document is validated against that schema first (nothing is written when it
+        does not match), and this process then reads the file back without validating it
+        again (``schemas.validate_file``)."""
         self.ensure()
         if record is not None:
             obj = {**obj, "produced_by": record}
-        return write_json(self.path(name), obj, indent=indent)
+        path = self.path(name)
+        if schema is not None:
+            from .schemas import remember_valid, validate
+
+            validate(schema, obj, path)
+        out = write_json(path, obj, indent=indent)
+        if schema is not None:
+            remember_valid(schema, path)
+        return out
 
     # ------------------------------------------------------------------ provenance
     def make_record(self, stage: str, config: Any, inputs: dict[str, str | os.PathLike]) -> dict:

@@ -26,7 +26,7 @@ from pathlib import Path
 from .clipdir import ClipDir, file_fingerprint
 from .errors import InputError, RejectedClip
 from .info import BDD_ID, check_info_matches, find_info, read_info
-from .schemas import remember_valid, validate, validate_file
+from .schemas import validate_file
 from .video import count_decodable, probe
 
 __all__ = [
@@ -170,9 +170,7 @@ def ingest(
         "rejection": None,
     }
     record = clip.make_record(STAGE, cfg, inputs)
-    validate("clip", {**manifest, "produced_by": record}, clip.path("clip"))
-    clip.save_json("clip", manifest, record)
-    remember_valid("clip", clip.path("clip"))
+    clip.save_json("clip", manifest, record, schema="clip")
     clip.save_report(STAGE, {"seconds": round(time.perf_counter() - t_start, 3), "frames_decoded": decoded})
     return IngestResult(clip, {**manifest, "produced_by": record}, skipped=False)
 

@@ -570,7 +570,6 @@ def run_stage(clip, config: PixelmapConfig = PixelmapConfig(), force: bool = Fal
     from .clipdir import file_fingerprint
     from .ingest import load_manifest, source_paths
     from .progress import progress
-    from .schemas import validate
     from .trajectory import load_trajectory
     from .video import VideoReader
 
@@ -647,8 +646,7 @@ def run_stage(clip, config: PixelmapConfig = PixelmapConfig(), force: bool = Fal
         meta["refined_poses"] = refined.to_json()
     record = clip.make_record(STAGE, stage_cfg, inputs)
     record["outputs"] = {k: file_fingerprint(clip.path(k)) for k in ("pixelmap", "pixelmap_source")}
-    validate("pixelmap", {**meta, "produced_by": record}, clip.path("pixelmap_meta"))
-    clip.save_json("pixelmap_meta", meta, record)
+    clip.save_json("pixelmap_meta", meta, record, schema="pixelmap")
     seconds = time.perf_counter() - t0
     clip.save_report(STAGE, {"seconds": round(seconds, 3), "frames": mosaic.frames_written, "tiles": len(mosaic.tiles),
                              "tile_megabytes": round(mosaic.nbytes / 2**20, 1), "hood_rows": int(hood)})

@@ -57,7 +57,7 @@ from .clipdir import ClipDir
 from .errors import InputError, RejectedClip
 from .geometry import GeoOrigin, wrap_angle, yaw_from_course
 from .info import BddInfo, read_info
-from .schemas import remember_valid, validate, validate_file
+from .schemas import validate_file
 
 __all__ = [
     "REASONS",
@@ -705,9 +705,7 @@ def run_stage(clip: ClipDir, config: TrajectoryConfig = TrajectoryConfig(), forc
         raise
     obj = traj.to_json(manifest["clip_id"])
     record = clip.make_record(STAGE, stage_cfg, inputs)
-    validate("trajectory", {**obj, "produced_by": record}, clip.path("trajectory"))
-    clip.save_json("trajectory", obj, record, indent=None)
-    remember_valid("trajectory", clip.path("trajectory"))
+    clip.save_json("trajectory", obj, record, indent=None, schema="trajectory")
     clear_rejection(clip, STAGE)
     clip.save_report(
         STAGE,

@@ -136,7 +136,7 @@ class HomoGridFusion(nn.Module):
             self.convs = None
             self.halo, n_feat = 0, c_in
         self.block1 = _BiLSTMBlock(n_feat, cfg.lstm_hidden, cfg.mlp_hidden, cfg.block_channels)
-        n_out = cfg.num_classes + (1 if getattr(cfg, "prior", "none") == "gated" else 0)  # + the gate of NeMO's prior
+        n_out = cfg.num_classes + (1 if cfg.prior == "gated" else 0)  # + the gate of NeMO's prior
         self.block2 = _BiLSTMBlock(cfg.block_channels, cfg.lstm_hidden, cfg.mlp_hidden, n_out, summary=True)
 
     @property

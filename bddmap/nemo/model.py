@@ -301,8 +301,7 @@ class NeMO(FuserBase):
         if self.cfg.prior == "gated":  # a learned per-cell blend of the history and the frame
             nc = self.num_classes
             g = torch.sigmoid(fused[:, nc : nc + 1])
-            ph = torch.softmax(hist, 1) if self.cfg.input_kind == "probs" else hist
-            p = torch.where(obs > 0.5, (1 - g) * ph + g * p, p).clamp_min(self.PRIOR_FLOOR)
+            p = torch.where(obs > 0.5, (1 - g) * torch.softmax(hist, 1) + g * p, p).clamp_min(self.PRIOR_FLOOR)
             fused = fused[:, :nc]
         return fused + torch.log(p) * m  # residual on the prior's log-probabilities
 
