@@ -51,7 +51,7 @@ from .annotation import CLASSES, Annotation, load_annotation
 from .errors import InputError
 from .geometry import BevGrid, PixelmapGrid, world_from_ego
 from .io import read_json, write_bytes, write_image, write_json
-from .metrics_iou import IoUAccumulator, counts_from_confusion, confusion, iou_table, labels_from_probs
+from .metrics_iou import IoUAccumulator, bootstrap_delta, counts_from_confusion, confusion, iou_table, labels_from_probs
 from .rasterize import RasterStyle, bev_masks_batch, scene_masks, to_index
 
 if TYPE_CHECKING:  # the format's dataclass; importing it at run time pulls in torch
@@ -61,6 +61,7 @@ __all__ = [
     "ABLATION_NAMES",
     "BenchmarkConfig",
     "METHODS",
+    "compare_methods",
     "evaluation_region",
     "method_label",
     "pose_noise",
@@ -199,6 +200,21 @@ def evaluation_region(poses, masks, bev: BevGrid, grid: PixelmapGrid) -> np.ndar
 
 
 # --------------------------------------------------------------------------- scoring one scene
+#: forward-distance bands of the single-frame breakdown (``range_bands``)
+RANGE_BANDS = 5
+
+
+def range_bands(bev: BevGrid, n: int = RANGE_BANDS) -> list[tuple[str, slice]]:
+    """``n`` equal bands of forward distance over the bev grid, nearest first: ``[("0-6 m", rows), ...]``
+    (row 0 is the farthest ahead, so the nearest band is the last rows)."""
+    edges = np.round(np.linspace(0, bev.rows, n + 1)).astype(int)
+    out = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        lo, hi = bev.x_min + a * bev.resolution, bev.x_min + b * bev.resolution
+        out.append((f"{lo:g}-{hi:g} m", slice(bev.rows - b, bev.rows - a)))
+    return out
+
+
 @dataclass
 class SceneScore:
     clip_id: str
@@ -238,6 +254,9 @@ def score_scene(preds: BevPredictions, ann: Annotation, fusers: dict, levels: li
     out = SceneScore(preds.clip_id, n, int(region.sum()))
     front = labels_from_probs(preds.probs, mask)
     out.counts[("ego", None, "frontend")] = counts_from_confusion(confusion(front, gt_ego, mask))
+    for name, rows in range_bands(bev):
+        out.counts[("range", name, "frontend")] = counts_from_confusion(
+            confusion(front[:, rows], gt_ego[:, rows], mask[:, rows]))
     out.scoring_s += time.perf_counter() - t0
     probs_t = [torch.from_numpy(np.ascontiguousarray(preds.probs[t], dtype=np.float32)) for t in range(n)]
     mask_t = [torch.from_numpy(np.ascontiguousarray(mask[t])) for t in range(n)]
@@ -266,6 +285,31 @@ def score_scene(preds: BevPredictions, ann: Annotation, fusers: dict, levels: li
                 tick()
     if keep_maps:
         out.gt, out.region = gt_scene, region
+    return out
+
+
+# --------------------------------------------------------------------------- is a difference real?
+#: resamples of the paired bootstrap over scenes (``compare_methods``)
+BOOTSTRAP_RESAMPLES = 2000
+
+
+def compare_methods(per_scene: dict, ids: list[str], methods: list[str], levels: list[str], table: str = "scene",
+                    resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0) -> dict:
+    """Paired bootstrap over scenes (``metrics_iou.bootstrap_delta``) of the All-mIoU differences that
+    the benchmark is about: every NeMO method (``nemo``, ``nemo:<ablation>``) against every baseline,
+    and Maxpool against Overwrite.  ``per_scene`` is ``results.json``'s; returns
+    ``{level: {"<a> - <b>": {delta, ci95, p_le_0, resamples, scenes}}}``."""
+    learned = [m for m in methods if m == "nemo" or m.startswith("nemo:")]
+    base = [m for m in ("overwrite", "maxpool") if m in methods]
+    pairs = [(a, b) for a in learned for b in base] + ([("maxpool", "overwrite")] if len(base) == 2 else [])
+    out: dict = {}
+    for lv in levels:
+        for a, b in pairs:
+            def counts(m):
+                rows = [per_scene[c][table][lv][m] for c in ids]
+                return np.array([[r["intersection"], r["union"]] for r in rows], np.int64)
+
+            out.setdefault(lv, {})[f"{a} - {b}"] = bootstrap_delta(counts(a), counts(b), resamples, seed)
     return out
 
 
@@ -493,6 +537,8 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
         for (table, lv, m), (inter, union) in sc.counts.items():
             k = (table, lv, m)
             acc.setdefault(k, IoUAccumulator()).add_counts(inter, union)
+            if table == "range":  # split-level only
+                continue
             t = iou_table(inter, union)
             ps[table].setdefault(lv if lv is not None else "none", {})[m] = {
                 "all": t["all"], "intersection": inter.tolist(), "union": union.tolist()}
@@ -510,6 +556,7 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
 
     ego, scene = tables("ego"), tables("scene")
     frontend_row = ego.pop("none", {}).get("frontend")
+    by_range = {band: d["frontend"] for band, d in tables("range").items()}
     config = {
         "dataset": str(dataset.resolve()),
         "split": cfg.split,
@@ -541,7 +588,15 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
         "bddmap_version": __version__,
         "created_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "config": config,
-        "results": {"frontend": frontend_row, "ego": ego, "scene": scene},
+        "results": {"frontend": frontend_row, "frontend_by_range": by_range, "ego": ego, "scene": scene},
+        "comparisons": {
+            "method": "paired bootstrap over scenes: resample the split's scenes with replacement, sum their "
+                      "intersections and unions, difference of the two methods' All; 95 % percentile interval",
+            "resamples": BOOTSTRAP_RESAMPLES,
+            "seed": int(cfg.seed),
+            "scene": compare_methods(per_scene, ids, list(fusers), [_level_key(s) for s in levels], "scene",
+                                     BOOTSTRAP_RESAMPLES, cfg.seed),
+        },
         "per_scene": per_scene,
         "timing": {},
         "figures": [],
@@ -612,12 +667,19 @@ def results_markdown(results: dict) -> str:
             continue
         d = "" if (fa is None or t["all"] is None) else f"{t['all'] - fa + 0.0:+.1f}".replace("-0.0", "+0.0")
         L.append(f"| {method_label(m)} | ✓ | " + " | ".join(_row_cells(t)) + f" | {d} |")
+    if res.get("frontend_by_range"):
+        L += ["", "The single-frame row by forward distance (how far ahead of the car a cell is):", "",
+              "| Distance | Divider | Ped Crossing | Boundary | All |", "|---|---|---|---|---|"]
+        for band, t in res["frontend_by_range"].items():
+            L.append(f"| {band} | " + " | ".join(_row_cells(t)) + " |")
     # table 2
     L += ["", f"## Table 2: scene-level long-range maps{noise_note}", "",
           "All frames of a scene fused into one map, scored on the cells the frames observe.", "", head]
     for m, t in res["scene"].get(lv, {}).items():
         if not m.startswith("nemo:"):
             L.append(f"| {method_label(m)} | " + " | ".join(_row_cells(t)) + " |")
+    L += _comparison_lines(results)
+    L += _per_scene_lines(results, lv)
     # table 3
     abl = [m for m in res["scene"].get(lv, {}) if m.startswith("nemo:")]
     if abl:
@@ -669,6 +731,43 @@ def results_markdown(results: dict) -> str:
         L.append(f"- time: {tm.get('total_s')} s in all ({tm.get('fusion_s')} s fusion, "
                  f"{tm.get('scoring_s')} s rasterizing + scoring)")
     return "\n".join(L) + "\n"
+
+
+def _signed(v: float) -> str:
+    return f"{v + 0.0:+.1f}".replace("-0.0", "+0.0")
+
+
+def _pair_label(key: str) -> str:
+    a, b = key.split(" - ")
+    return f"{method_label(a)} − {method_label(b)}"
+
+
+def _comparison_lines(results: dict) -> list[str]:
+    comp = results.get("comparisons", {})
+    rows = [(lv, k, r) for lv, d in comp.get("scene", {}).items() for k, r in d.items()]
+    if not rows:
+        return []
+    n = next(iter(rows))[2]["scenes"]
+    L = ["", f"Is a difference real? Paired bootstrap over the {n} scenes ({comp['resamples']} resamples, "
+              f"seed {comp['seed']}): the scenes are drawn with replacement, the same draw for both methods, "
+              "and the split's All recomputed from the summed counts.", "",
+         "| Noise | Difference | Δ All | 95 % interval | share of resamples with Δ ≤ 0 |", "|---|---|---|---|---|"]
+    for lv, k, r in rows:
+        lo, hi = r["ci95"]
+        L.append(f"| [{lv}, {lv}] | {_pair_label(k)} | {_signed(r['delta'])} | [{_signed(lo)}, {_signed(hi)}] | "
+                 f"{'–' if r['p_le_0'] is None else format(r['p_le_0'], '.2f')} |")
+    return L
+
+
+def _per_scene_lines(results: dict, lv: str) -> list[str]:
+    methods = results["config"]["methods"]
+    L = ["", f"Per scene (scene-level All, noise [{lv}, {lv}]):", "",
+         "| Scene | Frames | " + " | ".join(method_label(m) for m in methods) + " |",
+         "|---|---|" + "---|" * len(methods)]
+    for cid, ps in results["per_scene"].items():
+        row = ps["scene"].get(lv, {})
+        L.append(f"| {cid} | {ps['frames']} | " + " | ".join(_f(row.get(m, {}).get("all")) for m in methods) + " |")
+    return L
 
 
 def _write_figures(out_dir: Path, results: dict, kept: list[SceneScore], levels: list[float]) -> list[str]:

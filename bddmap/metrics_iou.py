@@ -35,6 +35,7 @@ __all__ = [
     "CLASSES",
     "IoUAccumulator",
     "binary_counts",
+    "bootstrap_delta",
     "confusion",
     "counts_from_confusion",
     "iou_table",
@@ -149,3 +150,47 @@ class IoUAccumulator:
         out = iou_table(self.intersection, self.union)
         out["samples"] = self.samples
         return out
+
+
+def _all_of(inter: np.ndarray, union: np.ndarray) -> np.ndarray:
+    """All mIoU (%) of summed counts ``(..., C)``: the mean over classes with a non-empty union."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        iou = np.where(union > 0, 100.0 * inter / np.maximum(union, 1), np.nan)
+    ok = union > 0
+    return np.where(ok.any(-1), np.nansum(iou, -1) / np.maximum(ok.sum(-1), 1), np.nan)
+
+
+def bootstrap_delta(counts_a, counts_b, resamples: int = 2000, seed: int = 0) -> dict:
+    """Paired bootstrap over scenes of ``All(a) - All(b)`` (HDMapNet sums, :func:`iou_table`'s All).
+
+    ``counts_a``, ``counts_b``: ``(S, 2, C)`` per-scene (intersection, union) of two methods on
+    the same S scenes.  Each resample draws S scenes with replacement (the same draw for both
+    methods: the comparison is paired), sums their counts and takes the difference of the two
+    All values.  Returns ``{"delta"`` (on all scenes), ``"ci95"`` [2.5 %, 97.5 %] percentiles,
+    ``"p_le_0"`` (share of resamples with a difference <= 0), ``"resamples"``, ``"scenes"}``;
+    with one scene the interval is that scene's difference.
+
+    Example:
+        >>> a = np.array([[[5, 5, 5], [10, 10, 10]], [[6, 6, 6], [10, 10, 10]]])
+        >>> b = np.array([[[4, 4, 4], [10, 10, 10]], [[5, 5, 5], [10, 10, 10]]])
+        >>> r = bootstrap_delta(a, b)
+        >>> round(r["delta"], 6), r["ci95"][0] > 0, r["p_le_0"]
+        (10.0, True, 0.0)
+    """
+    a = np.asarray(counts_a, dtype=np.int64)
+    b = np.asarray(counts_b, dtype=np.int64)
+    if a.shape != b.shape or a.ndim != 3 or a.shape[1] != 2 or len(a) == 0:
+        raise ValueError(f"counts must both be (S >= 1, 2, C), got {a.shape} and {b.shape}")
+    S = len(a)
+    delta = float(_all_of(*a.sum(0)) - _all_of(*b.sum(0)))
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), S]))
+    draws = rng.integers(0, S, size=(int(resamples), S))
+    weights = np.zeros((int(resamples), S), np.int64)
+    np.add.at(weights, (np.arange(int(resamples))[:, None], draws), 1)  # scene multiplicities per resample
+    sa = (weights @ a.reshape(S, -1)).reshape(-1, 2, a.shape[2])
+    sb = (weights @ b.reshape(S, -1)).reshape(-1, 2, b.shape[2])
+    d = _all_of(sa[:, 0], sa[:, 1]) - _all_of(sb[:, 0], sb[:, 1])
+    d = d[np.isfinite(d)]
+    lo, hi = (np.percentile(d, [2.5, 97.5]) if len(d) else (np.nan, np.nan))
+    return {"delta": delta, "ci95": [float(lo), float(hi)], "p_le_0": float(np.mean(d <= 0)) if len(d) else None,
+            "resamples": int(resamples), "scenes": S}

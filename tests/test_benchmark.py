@@ -120,6 +120,38 @@ def test_end_to_end_outputs(noisy_run, capsys):
     assert res["timing"]["scoring_s"] < 10
 
 
+def test_single_frame_by_forward_distance(noisy_run):
+    from bddmap.benchmark import range_bands
+
+    out, res = noisy_run
+    bands = res["results"]["frontend_by_range"]
+    names = [n for n, _ in range_bands(BEV)]
+    assert list(bands) == names and len(names) == 5 and names[0].startswith(f"{BEV.x_min:g}-")
+    rows = [r for _, sl in range_bands(BEV) for r in range(BEV.rows)[sl]]
+    assert sorted(rows) == list(range(BEV.rows))  # the bands cover every row once
+    front = res["results"]["frontend"]["classes"]
+    for c in ("divider", "ped_crossing", "boundary"):  # the bands' counts add up to the single-frame row
+        assert sum(b["classes"][c]["union"] for b in bands.values()) == front[c]["union"]
+        assert sum(b["classes"][c]["intersection"] for b in bands.values()) == front[c]["intersection"]
+    assert "| Distance | Divider |" in (out / "results.md").read_text()
+
+
+def test_paired_bootstrap_of_the_differences(noisy_run):
+    out, res = noisy_run
+    comp = res["comparisons"]
+    assert comp["resamples"] == 2000 and comp["seed"] == 0
+    assert set(comp["scene"]) == {"0", "0.5", "2"}
+    for lv, d in comp["scene"].items():
+        assert list(d) == ["maxpool - overwrite"]  # no NeMO in this run: the baselines' own comparison
+        r = d["maxpool - overwrite"]
+        sc = res["results"]["scene"][lv]
+        assert r["delta"] == pytest.approx(sc["maxpool"]["all"] - sc["overwrite"]["all"])
+        assert r["ci95"][0] <= r["delta"] <= r["ci95"][1] and r["scenes"] == 2
+    md = (out / "results.md").read_text()
+    assert "Paired bootstrap over the 2 scenes" in md and "| [0, 0] | Maxpool − Overwrite |" in md
+    assert f"| scene0 | {FRAMES} |" in md  # the per-scene table
+
+
 def test_pose_noise_lowers_scores(noisy_run):
     _, res = noisy_run
     sc = res["results"]["scene"]
@@ -164,6 +196,9 @@ def test_nemo_and_ablation_plumbing(tmp_path, capsys):
     assert cks["nemo:no_lsa"]["differs_from_expected"] == {}
     md = (out / "results.md").read_text()
     assert "Table 3" in md and "w/o LSA" in md
+    assert list(res["comparisons"]["scene"]["0"]) == ["nemo - overwrite", "nemo - maxpool", "nemo:no_lsa - overwrite",
+                                                      "nemo:no_lsa - maxpool", "maxpool - overwrite"]
+    assert "| [0, 0] | NeMO (w/o LSA) − Maxpool |" in md
 
 
 def test_bad_predictions_file_is_one_error(tmp_path, capsys):

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from bddmap.metrics_iou import (IoUAccumulator, binary_counts, confusion, counts_from_confusion, iou_table,
-                                labels_from_probs)
+from bddmap.metrics_iou import (IoUAccumulator, binary_counts, bootstrap_delta, confusion, counts_from_confusion,
+                                iou_table, labels_from_probs)
 from bddmap.rasterize import to_onehot
 
 
@@ -101,3 +101,64 @@ def test_scores_a_large_split_fast():
     acc.add(gt, gt, valid)
     assert time.perf_counter() - t < 5.0
     assert acc.result()["all"] == pytest.approx(100.0)
+
+
+# --------------------------------------------------------------------------- paired bootstrap over scenes
+def _scene_counts(rng, S, base=0.4, shift=0.0, noise=0.1):
+    """(S, 2, 3) per-scene counts with IoU about base + shift (plus per-scene noise)."""
+    union = rng.integers(500, 5000, (S, 3))
+    iou = np.clip(base + shift + noise * rng.standard_normal((S, 3)), 0.01, 0.99)
+    return np.stack([np.round(iou * union).astype(np.int64), union], 1)
+
+
+def test_bootstrap_point_estimate_is_the_split_difference():
+    rng = np.random.default_rng(0)
+    a, b = _scene_counts(rng, 9), _scene_counts(rng, 9)
+    r = bootstrap_delta(a, b, resamples=500)
+    want = iou_table(*a.sum(0))["all"] - iou_table(*b.sum(0))["all"]
+    assert r["delta"] == pytest.approx(want, abs=1e-9)
+    assert r["ci95"][0] <= r["delta"] <= r["ci95"][1]
+    assert r["scenes"] == 9 and r["resamples"] == 500
+
+
+def test_bootstrap_identical_methods_give_a_zero_interval():
+    a = _scene_counts(np.random.default_rng(1), 5)
+    r = bootstrap_delta(a, a.copy(), resamples=200)
+    assert r["delta"] == 0 and r["ci95"] == [0.0, 0.0] and r["p_le_0"] == 1.0
+
+
+def test_bootstrap_is_paired_and_seeded():
+    rng = np.random.default_rng(2)
+    b = _scene_counts(rng, 8, noise=0.3)  # scenes differ a lot ...
+    a = b.copy()
+    a[:, 0] = np.minimum(a[:, 1], a[:, 0] + a[:, 1] // 50)  # ... but a beats b by 2 points in every scene
+    r = bootstrap_delta(a, b, resamples=1000, seed=3)
+    assert r["ci95"][0] > 0 and r["p_le_0"] == 0.0  # paired: the scene-to-scene spread cancels
+    assert bootstrap_delta(a, b, resamples=1000, seed=3) == r
+    assert bootstrap_delta(a, b, resamples=1000, seed=4)["ci95"] != r["ci95"]
+
+
+def test_bootstrap_interval_covers_zero_for_a_coin_flip():
+    rng = np.random.default_rng(5)
+    b = _scene_counts(rng, 6, noise=0.15)
+    a = _scene_counts(rng, 6, noise=0.15)  # two unrelated methods of the same quality
+    r = bootstrap_delta(a, b, resamples=2000)
+    assert r["ci95"][0] < 0 < r["ci95"][1]
+    assert 0.0 < r["p_le_0"] < 1.0
+
+
+def test_bootstrap_skips_empty_classes_like_iou_table():
+    a = np.array([[[5, 0, 5], [10, 0, 10]], [[6, 0, 6], [10, 0, 10]]])  # no ped crossing anywhere
+    r = bootstrap_delta(a, a.copy(), resamples=50)
+    assert r["delta"] == 0
+    b = a.copy()
+    b[:, 0, 0] -= 1
+    assert bootstrap_delta(a, b, resamples=50)["delta"] == pytest.approx(
+        iou_table(*a.sum(0))["all"] - iou_table(*b.sum(0))["all"])
+
+
+def test_bootstrap_refuses_bad_shapes():
+    with pytest.raises(ValueError):
+        bootstrap_delta(np.zeros((3, 2, 3)), np.zeros((2, 2, 3)))
+    with pytest.raises(ValueError):
+        bootstrap_delta(np.zeros((0, 2, 3)), np.zeros((0, 2, 3)))
