@@ -2,9 +2,11 @@
 """Non-learned fusion rules beside Overwrite and Maxpool, on a benchmark's saved predictions.
 
 What temporal fusion can give without learning: a running blend
-``p = (1 - a) p_hist + a p_cur`` (a = 0.5, 0.3) and the running mean, scored
-exactly as ``bddmap benchmark`` scores its methods (scene-level All mIoU, the
-same pose-noise model and seed).
+``p = (1 - a) p_hist + a p_cur`` (a = 0.5, 0.3), the running mean, and a
+range-weighted running mean (each observation weighted by ``exp(-d / L)``, d =
+the cell's distance from the camera in that frame: near views count more),
+scored exactly as ``bddmap benchmark`` scores its methods (scene-level All
+mIoU, the same pose-noise model and seed).
 
     .venv/bin/python scripts/bench_fusers.py DATASET [--predictions DIR] [--noise 0,0.5]
 """
@@ -15,10 +17,12 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from bddmap.annotation import load_annotation
 from bddmap.benchmark import _level_key, _split_ids, raster_style, read_bev_predictions, score_scene
+from bddmap.geometry import BevGrid
 from bddmap.metrics_iou import IoUAccumulator
 from bddmap.nemo.baselines import Maxpool, Overwrite
 from bddmap.nemo.model import FuserBase
@@ -51,6 +55,30 @@ class Mean(FuserBase):
         return state[:, :4]
 
 
+class RangeWeightedMean(FuserBase):
+    """Running mean with weights ``exp(-d / L)``, d = distance (m) of the cell from the ego origin in the
+    frame that saw it (state: weighted mean probabilities + total weight)."""
+
+    state_channels = 5
+
+    def __init__(self, grid: BevGrid, length: float):
+        super().__init__()
+        d = np.linalg.norm(grid.cell_centres_ego(), axis=-1)
+        self.register_buffer("weight", torch.from_numpy(np.exp(-d / float(length))).float(), persistent=False)
+
+    def prepare(self, bev, mask):  # the weight travels with the frame as a fifth channel
+        return torch.cat([bev, self.weight.expand(bev.shape[0], 1, *self.weight.shape)], 1)
+
+    def combine(self, hist, hist_obs, cur, cur_mask):
+        w = cur[:, 4:5]
+        w0 = torch.where((hist_obs > 0.5)[:, None], hist[:, 4:5], torch.zeros_like(w))
+        st = torch.cat([(hist[:, :4] * w0 + cur[:, :4] * w) / (w0 + w).clamp_min(1e-12), w0 + w], 1)
+        return torch.where(cur_mask[:, None], st, hist)
+
+    def to_probs(self, state):
+        return state[:, :4]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dataset", type=Path)
@@ -60,11 +88,16 @@ def main() -> int:
     torch.set_num_threads(1)
     pred = args.predictions or args.dataset / "benchmark" / "predictions"
     levels = [float(x) for x in args.noise.split(",")]
+    ids = _split_ids(args.dataset, "val")
+    grid = read_bev_predictions(pred / f"{ids[0]}.npz", ids[0]).bev_grid
     fusers = {"Overwrite": Overwrite(), "Maxpool": Maxpool(), "blend a=0.5": Blend(0.5), "blend a=0.3": Blend(0.3),
-              "running mean": Mean()}
+              "running mean": Mean(), "range-weighted mean L=5 m": RangeWeightedMean(grid, 5.0),
+              "range-weighted mean L=10 m": RangeWeightedMean(grid, 10.0)}
     acc: dict = {}
-    for cid in _split_ids(args.dataset, "val"):
+    for cid in ids:
         p = read_bev_predictions(pred / f"{cid}.npz", cid)
+        if p.bev_grid != grid:
+            raise SystemExit(f"{pred / (cid + '.npz')}: bev grid differs from the first scene's")
         ann = load_annotation(ground_truth_path(pred, cid, args.dataset))
         sc = score_scene(p, ann, fusers, levels, 0, style=raster_style(p.bev_grid.resolution))
         for (table, lv, m), (i, u) in sc.counts.items():
