@@ -32,6 +32,11 @@ def add_arguments(p) -> None:
     p.add_argument("--class-weight", type=_weights, metavar="W0,W1,W2,W3",
                    help="fusion: cross-entropy weights of background, divider, ped_crossing, boundary "
                         "(default: none, as the paper; the frontend always uses 1,3,3,3)")
+    p.add_argument("--prior", choices=("none", "overwrite", "gated"),
+                   help="fusion: what NeMO's output is a correction of (default: the preset's; cpu: overwrite = the "
+                        "current frame, none = the paper's plain logits, gated = a learned per-cell blend of history "
+                        "and frame; data_spec/nemo.md)")
+    p.add_argument("--lr", type=positive_float, metavar="LR", help="Adam learning rate (default 1e-3, the paper's)")
     p.add_argument("--pose-noise", type=_sigma, default=0.0, metavar="SIGMA",
                    help="fusion: train on poses with Gaussian noise of up to SIGMA m (x, y) and SIGMA deg (yaw), "
                         "drawn per clip, as the benchmark's pose-noise test (default 0, as the paper)")
@@ -69,15 +74,16 @@ def run(args) -> int:
 
     T.threads(args.threads)
     if args.stage == "frontend":
-        if args.ablation or args.frontend or args.class_weight or args.pose_noise:
-            raise InputError("--ablation, --frontend, --class-weight and --pose-noise belong to --stage fusion",
+        if args.ablation or args.frontend or args.class_weight or args.pose_noise or args.prior:
+            raise InputError("--ablation, --frontend, --class-weight, --prior and --pose-noise belong to --stage fusion",
                              args.dataset)
         res = T.train_frontend(args.dataset, args.out, preset=args.preset, epochs=args.epochs, minutes=args.minutes,
-                               seed=args.seed, batch_size=args.batch_size or 8, quiet=args.quiet)
+                               seed=args.seed, batch_size=args.batch_size or 8, quiet=args.quiet, lr=args.lr or 1e-3)
     else:
         frontend = args.frontend or args.dataset / "checkpoints" / "frontend.pt"
         res = T.train_fusion(args.dataset, frontend, args.out, preset=args.preset, ablation=args.ablation,
                              epochs=args.epochs, minutes=args.minutes, seed=args.seed, batch_size=args.batch_size or 1,
-                             quiet=args.quiet, class_weight=args.class_weight, pose_noise=args.pose_noise)
+                             quiet=args.quiet, class_weight=args.class_weight, pose_noise=args.pose_noise,
+                             prior=args.prior, lr=args.lr or 1e-3)
     print(res.summary())
     return 0

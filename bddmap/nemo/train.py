@@ -33,7 +33,7 @@ import math
 import os
 import random
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -361,7 +361,7 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
                  cfg: NemoConfig | None = None, epochs: int | None = None, minutes: float | None = None, seed: int = 0,
                  batch_size: int = 1, lr: float = 1e-3, weight_decay: float = 1e-7, quiet: bool = False,
                  max_steps: int | None = None, plane: int | None = None,
-                 class_weight: tuple | None = None, pose_noise: float = 0.0) -> TrainResult:
+                 class_weight: tuple | None = None, pose_noise: float = 0.0, prior: str | None = None) -> TrainResult:
     """Train NeMO on the training clips with a frozen frontend; returns a :class:`TrainResult`.
 
     ``frontend``: a frontend checkpoint (``bddmap train --stage frontend``), an
@@ -372,6 +372,7 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
     Gaussian noise of s metres on x and y and s degrees on yaw, s drawn uniformly in
     [0, sigma] per clip, while the ground truth stays where it is (the benchmark's
     noise model), so the fusion learns not to trust a single misplaced frame.
+    ``prior`` (``none`` / ``overwrite`` / ``gated``) overrides the preset's ``NemoConfig.prior``.
     """
     t0 = time.perf_counter()
     if not (pose_noise >= 0 and math.isfinite(pose_noise)):
@@ -383,6 +384,8 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
             if ablation not in ABLATIONS:
                 raise ValueError(f"unknown ablation {ablation!r} (known: {', '.join(ABLATIONS)})")
             cfg = apply_ablation(cfg, ablation)
+    if prior is not None:
+        cfg = replace(cfg, prior=prior)
     name = "fusion" if ablation in (None, "full") else f"fusion_{ablation}"
     out = Path(out) if out is not None else _default_out(data, name)
     _check_out(out, "fusion")
