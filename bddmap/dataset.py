@@ -179,16 +179,44 @@ def _run_isolated(fn, it):
 
 
 # --------------------------------------------------------------------------- splits
-def scene_split(clip_ids: list[str], val_fraction: float = 46 / 446, seed: str = "bddmap") -> dict:
+def _hash_order(ids, seed: str) -> list[str]:
+    return sorted(set(ids), key=lambda c: hashlib.sha256(f"{seed}:{c}".encode()).hexdigest())
+
+
+def scene_split(clip_ids: list[str], val_fraction: float = 46 / 446, seed: str = "bddmap",
+                previous: dict | None = None) -> dict:
     """Deterministic train/val split by scene (one clip = one scene): clips sorted by a
     hash of (seed, id); the first round(val_fraction * n) (at least 1 when n >= 2) are val.
-    Adding clips never moves an existing clip across the split boundary by more than the
-    change in count."""
-    ids = sorted(set(clip_ids), key=lambda c: hashlib.sha256(f"{seed}:{c}".encode()).hexdigest())
+
+    ``previous`` (an earlier ``splits.json``: ``{"train": [...], "val": [...]}``): its scenes
+    keep their side, so a dataset that grows keeps its val scenes and its benchmark stays
+    comparable; only the scenes new to it are split, by the same rule with
+    ``val_fraction`` of the new ones (``0``: all to train) and no minimum of one.
+    """
+    if previous is not None:
+        ids = set(clip_ids)
+        val = ids & set(previous.get("val", ()))
+        train = (ids & set(previous.get("train", ()))) - val
+        new = _hash_order(ids - val - train, seed)
+        n_val = int(round(val_fraction * len(new)))
+        return {"val": sorted(val | set(new[:n_val])), "train": sorted(train | set(new[n_val:]))}
+    ids = _hash_order(clip_ids, seed)
     n_val = int(round(val_fraction * len(ids)))
     if len(ids) >= 2:
         n_val = min(max(n_val, 1), len(ids) - 1)
     return {"val": sorted(ids[:n_val]), "train": sorted(ids[n_val:])}
+
+
+def previous_split(path: Path) -> dict | None:
+    """The train/val lists of an existing ``splits.json`` (None when there is none; a damaged one
+    is an :class:`InputError`: it is never silently replaced)."""
+    if not Path(path).is_file():
+        return None
+    d = read_json(path)
+    if not (isinstance(d, dict) and d.get("format") == "bddmap.splits" and isinstance(d.get("train"), list)
+            and isinstance(d.get("val"), list) and all(isinstance(c, str) for c in d["train"] + d["val"])):
+        raise InputError("not a bddmap splits file (delete it or pass --resplit to split anew)", path)
+    return {"train": d["train"], "val": d["val"]}
 
 
 def training_clips(frame_counts: dict[str, int], fps: dict[str, float], T: int = 4, D: int = 4,
@@ -286,8 +314,12 @@ def summary_markdown(rows: list[dict]) -> str:
 def build_dataset(videos_dir, info_dir, out, workers: int | None = None, limit: int | None = None,
                   config: PipelineConfig = PipelineConfig(), force: bool = False, quiet: bool = False,
                   attributes=None, val_fraction: float = 46 / 446, T: int = 4, D: int = 4,
-                  sample_hz: float = 2.5, executor=None) -> dict:
-    """Build (or resume) a dataset folder; returns the index dict."""
+                  sample_hz: float = 2.5, executor=None, resplit: bool = False) -> dict:
+    """Build (or resume, or grow) a dataset folder; returns the index dict.
+
+    An existing ``splits.json`` is kept: its scenes stay on their side and only new
+    accepted scenes are split (``scene_split(previous=...)``); ``resplit`` splits
+    every scene anew."""
     from .progress import progress
 
     out = Path(out)
@@ -297,6 +329,7 @@ def build_dataset(videos_dir, info_dir, out, workers: int | None = None, limit: 
     if not pairs:
         raise InputError("no videos (*.mov, *.mp4) found", videos_dir)
     attrs = read_attributes(attributes) if attributes else {}
+    previous = None if resplit else previous_split(out / "splits.json")  # checked before any clip is processed
     out.mkdir(parents=True, exist_ok=True)
     index_path = out / "index.json"
     rows: dict[str, dict] = {}
@@ -316,7 +349,7 @@ def build_dataset(videos_dir, info_dir, out, workers: int | None = None, limit: 
     bar.close()
     all_rows = [rows[k] for k in sorted(rows)]
     accepted = [r["clip_id"] for r in all_rows if r["status"] == "accepted"]
-    split = scene_split(accepted, val_fraction)
+    split = scene_split(accepted, val_fraction, previous=previous)
     fcount, fps = {}, {}
     for cid in split["train"]:
         m = read_json(out / "clips" / cid / "clip.json")

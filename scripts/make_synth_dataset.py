@@ -117,17 +117,19 @@ def main() -> int:
     t0 = time.time()
     src, ds = args.out / "source", args.out / "dataset"
     n = args.train + args.val
-    have = {p.stem for p in (src / "videos").glob("*.mov")} if (src / "videos").is_dir() else set()
+    done = {json.loads(p.read_text())["seed"] for p in (src / "truth").glob("*/synth.json")}  # clips made before
     rng = np.random.default_rng(args.seed)
     for i in range(n):
-        sigma = float(rng.uniform(1.5, 4.0))
+        sigma = float(rng.uniform(1.5, 4.0))  # drawn for every clip, so clip i is the same in every run
         scen = SCENARIOS[i % len(SCENARIOS)]
-        if len(have) >= n:
-            break
+        if args.seed + i in done:
+            continue
         sh("synth", src, "--seed", args.seed + i, "--duration", args.duration, "--size", args.size,
            "--scenario", scen, "--gps-sigma", f"{sigma:.2f}", "--quiet")
-        have = {p.stem for p in (src / "videos").glob("*.mov")}
     val_fraction = args.val / n
+    if (ds / "splits.json").is_file():  # a rerun or a grown dataset: build-dataset keeps every scene's split
+        val_fraction = 0.0
+        print(f"{ds / 'splits.json'} exists: its scenes keep their split, new scenes go to train")
     sh("build-dataset", src / "videos", src / "info", "--out", ds, "--workers", args.workers,
        "--val-fraction", f"{val_fraction:.6f}", "--quiet")
     print((ds / "summary.md").read_text())

@@ -93,6 +93,25 @@ def test_batch_isolates_failures_and_resumes(source, tmp_path, capsys):
         assert r["stages"]["pixelmap"] == "done"
         assert png.stat().st_size > 1000
         break
+    # an existing splits.json is kept (a grown dataset keeps its val scenes) unless --resplit
+    argv = ["build-dataset", str(source / "videos"), str(source / "info"), "--out", str(ds), "--workers", "1", "--quiet"]
+    swapped = {**splits, "train": splits["val"], "val": splits["train"]}
+    (ds / "splits.json").write_text(json.dumps(swapped))
+    assert main(argv) == 0
+    kept = json.loads((ds / "splits.json").read_text())
+    assert (kept["train"], kept["val"]) == (splits["val"], splits["train"])
+    assert {c["clip_id"] for c in kept["training_clips"]["clips"]} == set(kept["train"])
+    assert main(argv + ["--resplit"]) == 0
+    again = json.loads((ds / "splits.json").read_text())
+    assert (again["train"], again["val"]) == (splits["train"], splits["val"])
+    capsys.readouterr()
+    (ds / "splits.json").write_text('{"format": "bddmap.splits", "train": "all"}')
+    t = time.perf_counter()
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "splits.json" in err[0] and "--resplit" in err[0]
+    assert time.perf_counter() - t < 5  # refused before any clip is looked at
+    assert main(argv + ["--resplit"]) == 0
 
 
 def test_interrupted_batch_equals_uninterrupted(source, tmp_path):
@@ -128,6 +147,24 @@ def test_split_and_training_clips():
     assert scene_split(list(reversed(ids))) == s  # order does not matter
     clips = training_clips({"a": 1200}, {"a": 30.0}, T=4, D=4, sample_hz=2.5)
     assert len(clips) == 25 and clips[0]["frames"] == [0, 12, 24, 36] and clips[1]["frames"][0] == 48
+
+
+def test_split_of_a_growing_dataset_keeps_its_scenes():
+    ids = [f"{i:08x}-00000000" for i in range(48)]
+    first = scene_split(ids, val_fraction=8 / 48)
+    more = ids + [f"{i:08x}-11111111" for i in range(80)]
+    grown = scene_split(more, val_fraction=0.0, previous=first)
+    assert grown["val"] == first["val"] and set(first["train"]) < set(grown["train"]) and len(grown["train"]) == 120
+    some = scene_split(more, val_fraction=0.25, previous=first)  # the share applies to the new scenes only
+    assert set(first["val"]) < set(some["val"]) and len(some["val"]) == 8 + 20
+    assert set(first["train"]) <= set(some["train"])
+    # a scene that is no longer accepted leaves the split; a kept scene never changes sides
+    fewer = scene_split(ids[1:], val_fraction=0.5, previous=first)
+    assert ids[0] not in fewer["val"] + fewer["train"]
+    assert set(fewer["val"]) == set(first["val"]) - {ids[0]} and set(fewer["train"]) == set(first["train"]) - {ids[0]}
+    # without a previous split, growing can move scenes (the plain hash rule)
+    plain = scene_split(more, val_fraction=8 / 48)
+    assert plain["val"] != first["val"]
 
 
 def test_bad_folders(tmp_path, capsys):

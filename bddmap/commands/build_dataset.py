@@ -29,7 +29,11 @@ def add_arguments(p) -> None:
                         "that is stopped at the end")
     p.add_argument("--limit", type=positive_int, metavar="K", help="only the first K clips (by id)")
     p.add_argument("--attributes", type=Path, metavar="FILE", help="BDD100K labels JSON with weather/scene/timeofday attributes")
-    p.add_argument("--val-fraction", type=float, default=46 / 446, help="share of scenes in val (default 46/446, as the paper)")
+    p.add_argument("--val-fraction", type=float, default=46 / 446,
+                   help="share of scenes in val (default 46/446, as the paper); when DATASET/splits.json exists, "
+                        "its scenes keep their split and this is the share of the new scenes (0: all to train)")
+    p.add_argument("--resplit", action="store_true",
+                   help="split every scene anew instead of keeping an existing splits.json")
     add_force(p)
     add_quiet(p)
 
@@ -44,7 +48,7 @@ def run(args) -> int:
         print("bddmap build-dataset: error: --ray-address needs --executor ray", file=sys.stderr)
         return 2
     res = build_dataset(args.videos, args.infos, args.out, workers=args.workers, limit=args.limit, force=args.force,
-                        quiet=args.quiet, attributes=args.attributes, val_fraction=args.val_fraction,
+                        quiet=args.quiet, attributes=args.attributes, val_fraction=args.val_fraction, resplit=args.resplit,
                         executor=executor)
     n = len(res["rows"])
     rejected = {}
