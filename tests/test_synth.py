@@ -407,6 +407,42 @@ def test_cli_writes_and_reports(tmp_path, capsys):
     assert main(["synth", str(out), "--seed", "3", "--duration", "1", "--size", "256x144", "--scenario", "curve", "--quiet", "--force"]) == 0
 
 
+def test_a_failed_clip_leaves_nothing_behind(tmp_path, monkeypatch):
+    import bddmap.annotation
+
+    cfg = SynthConfig(seed=5, duration=1.0, width=128, height=72)
+    real = bddmap.annotation.save_annotation
+
+    def disk_full(*a, **k):  # fails after the video, info, poses and camera are written
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(bddmap.annotation, "save_annotation", disk_full)
+    with pytest.raises(OSError):
+        generate(tmp_path, cfg)
+    assert [p for p in tmp_path.rglob("*") if p.is_file()] == []  # no half clip (and no temp files)
+    monkeypatch.setattr(bddmap.annotation, "save_annotation", real)
+    r = generate(tmp_path, cfg)  # so a rerun is not refused as "already exists"
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    assert len(before) == 6
+    # --force: failing after the new video replaced the old one removes the whole clip ...
+    monkeypatch.setattr(bddmap.annotation, "save_annotation", disk_full)
+    with pytest.raises(OSError):
+        generate(tmp_path, cfg, overwrite=True)
+    assert not r.video.exists() and not r.synth.exists() and not r.info.exists()
+    # ... failing before anything was written keeps the old clip
+    monkeypatch.setattr(bddmap.annotation, "save_annotation", real)
+    generate(tmp_path, cfg)
+    import bddmap.synth.video
+
+    def broken_encoder(*a, **k):
+        raise OSError("encoder unavailable")
+
+    monkeypatch.setattr(bddmap.synth.video, "VideoWriter", broken_encoder)
+    with pytest.raises(OSError):
+        generate(tmp_path, cfg, overwrite=True)
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+
+
 def test_mp4v_fallback(tmp_path):
     r = generate(tmp_path, SynthConfig(seed=1, duration=1.0, width=256, height=144, encoder="mp4v"))
     cap = cv2.VideoCapture(str(r.video))

@@ -243,32 +243,52 @@ def generate(out_dir: str | os.PathLike, config: SynthConfig = SynthConfig(), *,
     for d in (video.parent, info.parent, tdir):
         _check_writable(d)
 
-    # ---------------------------------------------------------------- video
-    renderer = Renderer(p.world, p.camera, config.seed, config.sensor_noise, p.n_frames)
-    with atomic_path(video) as tmp:
-        with VideoWriter(tmp, config.width, config.height, FPS, config.encoder, config.preset, config.crf) as vw:
-            frames = _prefetch(render_frames(p, renderer))
-            for frame in progress(frames, total=p.n_frames, desc=f"synth {cid}", quiet=quiet, unit="frame"):
-                vw.write(frame)
-            encoder = vw.encoder
+    # A clip is its video, info and four truth files; synth.json is written last. If anything fails
+    # (or the run is interrupted) the files this call wrote are removed again, so no half clip is left
+    # that a rerun would refuse as "already exists" or a pipeline would read without its truth
+    # (with ``overwrite``, once the new video has replaced the old one, the old clip's files too).
+    made: list[Path] = []  # files this call has written
+    try:
+        # ---------------------------------------------------------------- video
+        renderer = Renderer(p.world, p.camera, config.seed, config.sensor_noise, p.n_frames)
+        with atomic_path(video) as tmp:
+            with VideoWriter(tmp, config.width, config.height, FPS, config.encoder, config.preset, config.crf) as vw:
+                frames = _prefetch(render_frames(p, renderer))
+                for frame in progress(frames, total=p.n_frames, desc=f"synth {cid}", quiet=quiet, unit="frame"):
+                    vw.write(frame)
+                encoder = vw.encoder
+        made.append(video)
 
-    # ---------------------------------------------------------------- info + truth
-    fc = p.to_truth
-    write_json(info, p.info(), indent=None)
-    x, y, yaw = fc.poses(p.poses_internal[:, 0], p.poses_internal[:, 1], p.poses_internal[:, 2])
-    poses = poses_json(cid, p.geo_origin, p.start_ms, FPS, x, y, yaw, p.speed)
-    validate("synth_truth_poses", poses, paths["poses"])
-    write_json(paths["poses"], poses)
-    cam = {"format": "bddmap.synth_truth_camera", "version": 1, "clip_id": cid, **p.camera.to_json()}
-    validate("synth_truth_camera", cam, paths["camera"])
-    write_json(paths["camera"], cam)
-    elements = tuple(
-        Element(id=f"t{i:04d}", cls=c, geometry=fc.geometry(g), attributes=a) for i, (c, g, a) in enumerate(p.world.elements)
-    )
-    ann = Annotation(clip_id=cid, geo_origin=p.geo_origin, elements=elements, source="truth")
-    record = {"stage": "synth", "bddmap_version": __version__, "config": config.to_json()}
-    save_annotation(paths["map"], ann, record=record)
-    write_json(paths["synth"], synth_json(p, encoder, renderer))
+        # ---------------------------------------------------------------- info + truth
+        fc = p.to_truth
+        write_json(info, p.info(), indent=None)
+        made.append(info)
+        x, y, yaw = fc.poses(p.poses_internal[:, 0], p.poses_internal[:, 1], p.poses_internal[:, 2])
+        poses = poses_json(cid, p.geo_origin, p.start_ms, FPS, x, y, yaw, p.speed)
+        validate("synth_truth_poses", poses, paths["poses"])
+        write_json(paths["poses"], poses)
+        made.append(paths["poses"])
+        cam = {"format": "bddmap.synth_truth_camera", "version": 1, "clip_id": cid, **p.camera.to_json()}
+        validate("synth_truth_camera", cam, paths["camera"])
+        write_json(paths["camera"], cam)
+        made.append(paths["camera"])
+        elements = tuple(
+            Element(id=f"t{i:04d}", cls=c, geometry=fc.geometry(g), attributes=a) for i, (c, g, a) in enumerate(p.world.elements)
+        )
+        ann = Annotation(clip_id=cid, geo_origin=p.geo_origin, elements=elements, source="truth")
+        record = {"stage": "synth", "bddmap_version": __version__, "config": config.to_json()}
+        save_annotation(paths["map"], ann, record=record)
+        made.append(paths["map"])
+        write_json(paths["synth"], synth_json(p, encoder, renderer))
+    except BaseException:
+        # with overwrite, once the new video is in place the old clip is gone: remove all of it
+        for f in [video, info, *paths.values()] if (overwrite and made) else made:
+            f.unlink(missing_ok=True)
+        try:
+            tdir.rmdir()
+        except OSError:
+            pass
+        raise
     return SynthResult(
         clip_id=cid,
         video=video,
