@@ -5,8 +5,10 @@ What temporal fusion can give without learning: a running blend
 ``p = (1 - a) p_hist + a p_cur`` (a = 0.5, 0.3), the running mean, and a
 range-weighted running mean (each observation weighted by ``exp(-d / L)``, d =
 the cell's distance from the camera in that frame: near views count more),
-scored exactly as ``bddmap benchmark`` scores its methods (scene-level All
-mIoU, the same pose-noise model and seed).
+and Overwrite with the background probability scaled before the argmax (how
+far the frontend's decision threshold is from the IoU-optimal one), scored
+exactly as ``bddmap benchmark`` scores its methods (scene-level All mIoU, the
+same pose-noise model and seed).
 
     .venv/bin/python scripts/bench_fusers.py DATASET [--predictions DIR] [--noise 0,0.5]
 """
@@ -39,6 +41,17 @@ class Blend(FuserBase):
     def combine(self, hist, hist_obs, cur, cur_mask):
         f = torch.where((hist_obs > 0.5)[:, None], (1 - self.a) * hist + self.a * cur, cur)
         return torch.where(cur_mask[:, None], f, hist)
+
+
+class ScaledOverwrite(Overwrite):
+    """Overwrite, read with the background channel multiplied by ``s`` (s > 1: fewer, thinner elements)."""
+
+    def __init__(self, s: float):
+        super().__init__()
+        self.s = float(s)
+
+    def to_probs(self, state):
+        return torch.cat([state[:, :1] * self.s, state[:, 1:]], 1)
 
 
 class Mean(FuserBase):
@@ -92,7 +105,8 @@ def main() -> int:
     grid = read_bev_predictions(pred / f"{ids[0]}.npz", ids[0]).bev_grid
     fusers = {"Overwrite": Overwrite(), "Maxpool": Maxpool(), "blend a=0.5": Blend(0.5), "blend a=0.3": Blend(0.3),
               "running mean": Mean(), "range-weighted mean L=5 m": RangeWeightedMean(grid, 5.0),
-              "range-weighted mean L=10 m": RangeWeightedMean(grid, 10.0)}
+              "range-weighted mean L=10 m": RangeWeightedMean(grid, 10.0),
+              "Overwrite, background x1.5": ScaledOverwrite(1.5), "Overwrite, background x2": ScaledOverwrite(2.0)}
     acc: dict = {}
     for cid in ids:
         p = read_bev_predictions(pred / f"{cid}.npz", cid)
