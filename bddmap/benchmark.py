@@ -748,7 +748,8 @@ def _comparison_lines(results: dict) -> list[str]:
     if not rows:
         return []
     n = next(iter(rows))[2]["scenes"]
-    L = ["", f"Is a difference real? Paired bootstrap over the {n} scenes ({comp['resamples']} resamples, "
+    over = f"the {n} scenes" if n > 1 else "the 1 scene (one scene: each interval is just its difference)"
+    L = ["", f"Is a difference real? Paired bootstrap over {over} ({comp['resamples']} resamples, "
               f"seed {comp['seed']}): the scenes are drawn with replacement, the same draw for both methods, "
               "and the split's All recomputed from the summed counts.", "",
          "| Noise | Difference | Δ All | 95 % interval | share of resamples with Δ ≤ 0 |", "|---|---|---|---|---|"]

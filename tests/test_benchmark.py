@@ -199,6 +199,9 @@ def test_nemo_and_ablation_plumbing(tmp_path, capsys):
     assert list(res["comparisons"]["scene"]["0"]) == ["nemo - overwrite", "nemo - maxpool", "nemo:no_lsa - overwrite",
                                                       "nemo:no_lsa - maxpool", "maxpool - overwrite"]
     assert "| [0, 0] | NeMO (w/o LSA) − Maxpool |" in md
+    assert "Paired bootstrap over the 1 scene (one scene:" in md
+    r = res["comparisons"]["scene"]["0"]["nemo - overwrite"]
+    assert r["scenes"] == 1 and r["ci95"][0] == pytest.approx(r["delta"]) == pytest.approx(r["ci95"][1])
 
 
 def test_bad_predictions_file_is_one_error(tmp_path, capsys):
