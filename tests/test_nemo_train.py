@@ -164,3 +164,39 @@ def test_cli_prior_and_learning_rate(ds, tiny_frontend, tmp_path, capsys):
         with pytest.raises(SystemExit) as e:
             main(["train", str(ds), "--stage", "fusion", *bad])
         assert e.value.code == 2
+
+
+def test_frame_augmentation_keeps_image_mask_and_target_together():
+    import torch
+
+    from bddmap.nemo.train import augment_frames
+
+    g = torch.Generator().manual_seed(0)
+    B, R, C = 16, 6, 9
+    img = torch.randint(0, 256, (B, 3, R, C), dtype=torch.uint8, generator=g)
+    mask = torch.zeros(B, R, C, dtype=torch.bool)
+    mask[:, 2:, : C // 2] = True  # asymmetric, so a mirror shows
+    tgt = torch.randint(0, 4, (B, R, C), generator=g) * mask
+    batch = {"image": img, "mask": mask, "target": tgt, "clip_id": ["x"] * B}
+    out = augment_frames(batch, torch.Generator().manual_seed(1))
+    assert out["clip_id"] is batch["clip_id"] and out["image"].dtype == torch.uint8
+    flipped = [bool((out["mask"][i] != mask[i]).any()) for i in range(B)]
+    assert 0 < sum(flipped) < B  # about half the frames are mirrored
+    for i in range(B):
+        m, t = (mask[i].flip(-1), tgt[i].flip(-1)) if flipped[i] else (mask[i], tgt[i])
+        assert torch.equal(out["mask"][i], m) and torch.equal(out["target"][i], t)
+        src = img[i].flip(-1) if flipped[i] else img[i]
+        assert torch.equal(out["image"][i][:, ~m], src[:, ~m])  # invisible cells untouched
+    gain = out["image"][:, :, out["mask"][0]].float().mean() / img[:, :, mask[0]].float().mean()
+    assert not torch.equal(out["image"], img) and 0.5 < float(gain) < 1.5
+    again = augment_frames(batch, torch.Generator().manual_seed(1))
+    assert all(torch.equal(again[k], out[k]) for k in ("image", "mask", "target"))
+
+
+def test_cli_frontend_augment(ds, tmp_path, capsys):
+    out = tmp_path / "aug.pt"
+    assert main(["train", str(ds), "--stage", "frontend", "--epochs", "1", "--augment", "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    assert load_frontend(out, expected=frontend_preset("cpu"))[1]["augment"] is True
+    rc = main(["train", str(ds), "--stage", "fusion", "--augment", "--epochs", "1", "--quiet", "--out", str(tmp_path / "f.pt")])
+    assert rc == 1 and "--augment belongs to --stage frontend" in capsys.readouterr().err

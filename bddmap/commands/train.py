@@ -36,6 +36,8 @@ def add_arguments(p) -> None:
                    help="fusion: what NeMO's output is a correction of (default: the preset's; cpu: overwrite = the "
                         "current frame, none = the paper's plain logits, gated = a learned per-cell blend of history "
                         "and frame; data_spec/nemo.md)")
+    p.add_argument("--augment", action="store_true",
+                   help="frontend: mirror frames left-right and jitter brightness / contrast during training")
     p.add_argument("--lr", type=positive_float, metavar="LR", help="Adam learning rate (default 1e-3, the paper's)")
     p.add_argument("--pose-noise", type=_sigma, default=0.0, metavar="SIGMA",
                    help="fusion: train on poses with Gaussian noise of up to SIGMA m (x, y) and SIGMA deg (yaw), "
@@ -78,8 +80,11 @@ def run(args) -> int:
             raise InputError("--ablation, --frontend, --class-weight, --prior and --pose-noise belong to --stage fusion",
                              args.dataset)
         res = T.train_frontend(args.dataset, args.out, preset=args.preset, epochs=args.epochs, minutes=args.minutes,
-                               seed=args.seed, batch_size=args.batch_size or 8, quiet=args.quiet, lr=args.lr or 1e-3)
+                               seed=args.seed, batch_size=args.batch_size or 8, quiet=args.quiet, lr=args.lr or 1e-3,
+                               augment=args.augment)
     else:
+        if args.augment:
+            raise InputError("--augment belongs to --stage frontend", args.dataset)
         frontend = args.frontend or args.dataset / "checkpoints" / "frontend.pt"
         res = T.train_fusion(args.dataset, frontend, args.out, preset=args.preset, ablation=args.ablation,
                              epochs=args.epochs, minutes=args.minutes, seed=args.seed, batch_size=args.batch_size or 1,

@@ -196,12 +196,31 @@ def _frontend_eval(net: IpmFrontend, loader) -> tuple[float, dict]:
     return tot / max(n, 1), miou(inter, union)
 
 
+def augment_frames(batch: dict, gen: torch.Generator, p_flip: float = 0.5, gain=(0.7, 1.3), shift: float = 20.0) -> dict:
+    """A training batch of frames (``image`` (B, 3, R, C) uint8, ``mask`` and ``target`` (B, R, C)), augmented
+    per frame: mirrored left-right with probability ``p_flip`` (image, mask and target together: a mirrored
+    road is a road) and the image's brightness and contrast changed (``gain`` uniform in the range, plus
+    an offset uniform in +-``shift`` grey levels, on the visible cells).  Other keys pass unchanged."""
+    img, mask, tgt = batch["image"], batch["mask"], batch["target"]
+    B = img.shape[0]
+    flip = torch.rand(B, generator=gen) < p_flip
+    fl = lambda x: torch.where(flip.view(-1, *[1] * (x.dim() - 1)), x.flip(-1), x)  # noqa: E731
+    img, mask, tgt = fl(img), fl(mask), fl(tgt)
+    g = gain[0] + (gain[1] - gain[0]) * torch.rand(B, 1, 1, 1, generator=gen)
+    o = (2 * torch.rand(B, 1, 1, 1, generator=gen) - 1) * shift
+    jit = (img.float() * g + o).clamp(0, 255).round().to(img.dtype)
+    img = torch.where(mask.bool()[:, None], jit, img)
+    return {**batch, "image": img, "mask": mask, "target": tgt}
+
+
 def train_frontend(dataset, out=None, preset: str = "cpu", cfg: FrontendConfig | None = None, epochs: int | None = None,
                    minutes: float | None = None, seed: int = 0, batch_size: int = 8, lr: float = 1e-3,
-                   weight_decay: float = 1e-7, quiet: bool = False, max_steps: int | None = None) -> TrainResult:
+                   weight_decay: float = 1e-7, quiet: bool = False, max_steps: int | None = None,
+                   augment: bool = False) -> TrainResult:
     """Train the default frontend on the train scenes' frames; returns a :class:`TrainResult`.
 
     ``cfg`` overrides the ``preset`` (``cpu``: 100 x 100 at 0.3 m; ``paper``: 200 x 200 at 0.15 m).
+    ``augment``: :func:`augment_frames` on every training batch (mirror + brightness / contrast).
     """
     t0 = time.perf_counter()
     data = dataset if isinstance(dataset, NemoData) else NemoData(dataset)
@@ -224,13 +243,15 @@ def train_frontend(dataset, out=None, preset: str = "cpu", cfg: FrontendConfig |
     what = f"frontend {cfg.name} ({cfg.preset}, {g.rows}x{g.cols} @ {g.resolution} m, {n_parameters(net) / 1e3:.0f} k params)"
     meta_base = {"stage": "frontend", "dataset": str(data.root), "seed": seed, "train_scenes": len(train_ids),
                  "val_scenes": len(val_ids), "train_frames": len(train_ds), "lr": lr, "weight_decay": weight_decay,
-                 "batch_size": batch_size}
+                 "batch_size": batch_size, "augment": bool(augment)}
     net.train()
     while epoch < budget.epochs and not budget.out_of_time():
         epoch += 1
         tot, n = 0.0, 0
         bar = progress(loader, desc=f"frontend epoch {epoch}", quiet=quiet, unit="batch")
         for b in bar:
+            if augment:
+                b = augment_frames(b, gen)
             loss = net.loss(net(b["image"], b["mask"]), b["target"], b["mask"])
             opt.zero_grad()
             loss.backward()
