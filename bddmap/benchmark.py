@@ -302,15 +302,11 @@ def compare_methods(per_scene: dict, ids: list[str], methods: list[str], levels:
     learned = [m for m in methods if m == "nemo" or m.startswith("nemo:")]
     base = [m for m in ("overwrite", "maxpool") if m in methods]
     pairs = [(a, b) for a in learned for b in base] + ([("maxpool", "overwrite")] if len(base) == 2 else [])
-    out: dict = {}
-    for lv in levels:
-        for a, b in pairs:
-            def counts(m):
-                rows = [per_scene[c][table][lv][m] for c in ids]
-                return np.array([[r["intersection"], r["union"]] for r in rows], np.int64)
+    def counts(lv, m):  # (S, 2, C) per-scene intersection and union
+        return np.array([[per_scene[c][table][lv][m][k] for k in ("intersection", "union")] for c in ids], np.int64)
 
-            out.setdefault(lv, {})[f"{a} - {b}"] = bootstrap_delta(counts(a), counts(b), resamples, seed)
-    return out
+    return {lv: {f"{a} - {b}": bootstrap_delta(counts(lv, a), counts(lv, b), resamples, seed) for a, b in pairs}
+            for lv in levels if pairs}
 
 
 # --------------------------------------------------------------------------- configuration

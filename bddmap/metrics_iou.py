@@ -154,10 +154,10 @@ class IoUAccumulator:
 
 def _all_of(inter: np.ndarray, union: np.ndarray) -> np.ndarray:
     """All mIoU (%) of summed counts ``(..., C)``: the mean over classes with a non-empty union."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        iou = np.where(union > 0, 100.0 * inter / np.maximum(union, 1), np.nan)
     ok = union > 0
-    return np.where(ok.any(-1), np.nansum(iou, -1) / np.maximum(ok.sum(-1), 1), np.nan)
+    iou = 100.0 * inter / np.maximum(union, 1)  # 0 where the union is empty (the intersection is too)
+    with np.errstate(invalid="ignore"):
+        return (iou * ok).sum(-1) / ok.sum(-1)  # NaN when no class has a union
 
 
 def bootstrap_delta(counts_a, counts_b, resamples: int = 2000, seed: int = 0) -> dict:

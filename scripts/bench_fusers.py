@@ -16,6 +16,7 @@ same pose-noise model and seed).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -54,23 +55,9 @@ class ScaledOverwrite(Overwrite):
         return torch.cat([state[:, :1] * self.s, state[:, 1:]], 1)
 
 
-class Mean(FuserBase):
-    """The running mean of every observation (state: mean probabilities + count)."""
-
-    state_channels = 5
-
-    def combine(self, hist, hist_obs, cur, cur_mask):
-        n = torch.where((hist_obs > 0.5)[:, None], hist[:, 4:5], torch.zeros_like(hist[:, 4:5]))
-        st = torch.cat([(hist[:, :4] * n + cur) / (n + 1), n + 1], 1)
-        return torch.where(cur_mask[:, None], st, hist)
-
-    def to_probs(self, state):
-        return state[:, :4]
-
-
 class RangeWeightedMean(FuserBase):
     """Running mean with weights ``exp(-d / L)``, d = distance (m) of the cell from the ego origin in the
-    frame that saw it (state: weighted mean probabilities + total weight)."""
+    frame that saw it (state: weighted mean probabilities + total weight); ``L = inf``: the plain running mean."""
 
     state_channels = 5
 
@@ -104,7 +91,7 @@ def main() -> int:
     ids = _split_ids(args.dataset, "val")
     grid = read_bev_predictions(pred / f"{ids[0]}.npz", ids[0]).bev_grid
     fusers = {"Overwrite": Overwrite(), "Maxpool": Maxpool(), "blend a=0.5": Blend(0.5), "blend a=0.3": Blend(0.3),
-              "running mean": Mean(), "range-weighted mean L=5 m": RangeWeightedMean(grid, 5.0),
+              "running mean": RangeWeightedMean(grid, math.inf), "range-weighted mean L=5 m": RangeWeightedMean(grid, 5.0),
               "range-weighted mean L=10 m": RangeWeightedMean(grid, 10.0),
               "Overwrite, background x1.5": ScaledOverwrite(1.5), "Overwrite, background x2": ScaledOverwrite(2.0)}
     acc: dict = {}
