@@ -84,8 +84,14 @@ _LABELS = {"frontend": "single frame", "overwrite": "Overwrite", "maxpool": "Max
 _CLASS_TITLES = {"divider": "Divider", "ped_crossing": "Ped Crossing", "boundary": "Boundary"}
 
 
+#: suffix of a method key whose poses are refined against the map (``--register``)
+REG = "+reg"
+
+
 def method_label(key: str) -> str:
-    """Display name of a method key (``nemo:no_lsa`` -> ``NeMO w/o LSA``)."""
+    """Display name of a method key (``nemo:no_lsa`` -> ``NeMO (w/o LSA)``, ``maxpool+reg`` -> ``Maxpool + reg``)."""
+    if key.endswith(REG):
+        return method_label(key[: -len(REG)]) + " + reg"
     if key.startswith("nemo:"):
         return f"NeMO ({ABLATION_NAMES.get(key[5:], key[5:])})"
     return _LABELS.get(key, key)
@@ -231,10 +237,14 @@ class SceneScore:
 
 
 def score_scene(preds: BevPredictions, ann: Annotation, fusers: dict, levels: list[float], seed: int,
-                style: RasterStyle = RasterStyle(), keep_maps: bool = False, tick=None) -> SceneScore:
+                style: RasterStyle = RasterStyle(), keep_maps: bool = False, tick=None,
+                register: dict | None = None) -> SceneScore:
     """Fuse and score one scene for every (noise level, method); see the module docstring.
 
-    ``fusers``: {method key: FuserBase}; ``tick()`` is called after each (level, method).
+    ``fusers``: {method key: FuserBase}; ``register``: {method key: Registration} for the methods
+    that fuse (and read their ego maps) at the poses of ``bddmap.nemo.register.refine_trajectory``
+    run on the noisy poses (the same refined poses for every method of one level).
+    ``tick()`` is called after each (level, method).
     """
     import torch
 
@@ -261,10 +271,17 @@ def score_scene(preds: BevPredictions, ann: Annotation, fusers: dict, levels: li
     probs_t = [torch.from_numpy(np.ascontiguousarray(preds.probs[t], dtype=np.float32)) for t in range(n)]
     mask_t = [torch.from_numpy(np.ascontiguousarray(mask[t])) for t in range(n)]
     for li, sigma in enumerate(levels):
-        poses = pose_noise(true, sigma, _noise_rng(seed, preds.clip_id, sigma))
+        measured = pose_noise(true, sigma, _noise_rng(seed, preds.clip_id, sigma))
         key = _level_key(sigma)
+        refined: dict = {}  # Registration -> the refined trajectory, once per level
         for name, fuser in fusers.items():
             t1 = time.perf_counter()
+            reg = (register or {}).get(name)
+            if reg is not None and reg not in refined:
+                from .nemo.register import refine_trajectory
+
+                refined[reg] = refine_trajectory(preds.probs, mask, measured, bev, reg)[0]
+            poses = measured if reg is None else refined[reg]
             s = fuser.stream(bev)
             ego = np.zeros((n, bev.rows, bev.cols), np.uint8)
             for t in range(n):
@@ -299,14 +316,44 @@ def compare_methods(per_scene: dict, ids: list[str], methods: list[str], levels:
     the benchmark is about: every NeMO method (``nemo``, ``nemo:<ablation>``) against every baseline,
     and Maxpool against Overwrite.  ``per_scene`` is ``results.json``'s; returns
     ``{level: {"<a> - <b>": {delta, ci95, p_le_0, resamples, scenes}}}``."""
-    learned = [m for m in methods if m == "nemo" or m.startswith("nemo:")]
-    base = [m for m in ("overwrite", "maxpool") if m in methods]
-    pairs = [(a, b) for a in learned for b in base] + ([("maxpool", "overwrite")] if len(base) == 2 else [])
+    pairs = comparison_pairs(methods)
     def counts(lv, m):  # (S, 2, C) per-scene intersection and union
         return np.array([[per_scene[c][table][lv][m][k] for k in ("intersection", "union")] for c in ids], np.int64)
 
     return {lv: {f"{a} - {b}": bootstrap_delta(counts(lv, a), counts(lv, b), resamples, seed) for a, b in pairs}
             for lv in levels if pairs}
+
+
+def comparison_pairs(methods) -> list[tuple[str, str]]:
+    """The (a, b) pairs of :func:`compare_methods`: every NeMO method against every baseline and Maxpool
+    against Overwrite; the same among the registered methods (``+reg``); every registered method
+    against itself unregistered (what the registration gives)."""
+    plain = [m for m in methods if not m.endswith(REG)]
+    learned = [m for m in plain if m == "nemo" or m.startswith("nemo:")]
+    base = [m for m in ("overwrite", "maxpool") if m in plain]
+    pairs = [(a, b) for a in learned for b in base] + ([("maxpool", "overwrite")] if len(base) == 2 else [])
+    pairs += [(a + REG, b + REG) for a, b in pairs if a + REG in methods and b + REG in methods]
+    return pairs + [(m + REG, m) for m in plain if m + REG in methods]
+
+
+def headline_comparisons(per_scene: dict, ids: list[str], methods: list[str], levels: list[float],
+                         resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0) -> dict:
+    """The paper's headline (table 4): every NeMO method at the largest noise level against every
+    unregistered baseline without noise, by the same paired bootstrap; ``{}`` without level 0 or a
+    level above it.  Keys ``"<a>@<level> - <b>@0"``."""
+    keys = {float(x) for x in levels}
+    top = max(keys) if keys else 0.0
+    if 0.0 not in keys or top <= 0:
+        return {}
+    hi, lo = _level_key(top), _level_key(0.0)
+    learned = [m for m in methods if m.split("+")[0] == "nemo" or m.startswith("nemo:")]
+    base = [m for m in ("overwrite", "maxpool") if m in methods]
+
+    def counts(lv, m):
+        return np.array([[per_scene[c]["scene"][lv][m][k] for k in ("intersection", "union")] for c in ids], np.int64)
+
+    return {f"{a}@{hi} - {b}@{lo}": bootstrap_delta(counts(hi, a), counts(lo, b), resamples, seed)
+            for a in learned for b in base}
 
 
 # --------------------------------------------------------------------------- configuration
@@ -325,6 +372,7 @@ class BenchmarkConfig:
     quiet: bool = False
     figures: int = 3  # scenes drawn in maps_*.png
     limit: int | None = None  # only the first K scenes of the split
+    register: object | None = None  # a bddmap.nemo.register.Registration: also every method + reg
 
     def out_dir(self) -> Path:
         return Path(self.out) if self.out is not None else Path(self.dataset) / "benchmark"
@@ -333,6 +381,8 @@ class BenchmarkConfig:
         """ValueError for inconsistent options (a usage error in the CLI)."""
         if not self.methods:
             raise ValueError("--methods needs at least one method")
+        if self.register is not None:
+            self.register.check()
         bad = [m for m in self.methods if m not in METHODS]
         if bad:
             raise ValueError(f"unknown method(s) {', '.join(bad)} (choose from {', '.join(METHODS)})")
@@ -475,6 +525,11 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
     out_dir = cfg.out_dir()
     levels = [float(s) for s in cfg.noise]
     fusers, fuser_info = _load_fusers(cfg)
+    registered = {}
+    if cfg.register is not None:  # every main method once more, its poses refined against the map
+        for m in [m for m in fusers if not m.startswith("nemo:")]:
+            fusers[m + REG] = fusers[m]
+            registered[m + REG] = cfg.register
     torch_threads = torch.get_num_threads()
     source = {}
     if cfg.predictions is not None:
@@ -523,7 +578,7 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
         style = raster_style(preds.bev_grid.resolution)
         styles[json.dumps(grids[cid], sort_keys=True)] = style.to_json()
         sc = score_scene(preds, ann, fusers, levels, cfg.seed, style=style, keep_maps=i < cfg.figures,
-                         tick=lambda: bar.update(1))
+                         tick=lambda: bar.update(1), register=registered)
         fusion_s += sc.fusion_s
         for m, v in sc.method_s.items():
             method_s[m] = method_s.get(m, 0.0) + v
@@ -565,6 +620,11 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
         "predictions": source,
         "frontends": sorted(frontends),
         "checkpoints": fuser_info,
+        "registration": None if cfg.register is None else {
+            "methods": sorted(registered), **cfg.register.to_dict(),
+            "what": "the noisy poses of each scene refined together before fusion "
+                    "(bddmap.nemo.register.refine_trajectory: each frame registered to its 3 predecessors, "
+                    "pose graph with a 0.5 m prior; yaw kept); the ego read uses the refined poses"},
         "bev_grids": [{"bev_grid": json.loads(k), "raster_style": v} for k, v in sorted(styles.items())],
         "scene_resolution": "the bev grid's resolution",
         "evaluation": {
@@ -592,6 +652,7 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
             "seed": int(cfg.seed),
             "scene": compare_methods(per_scene, ids, list(fusers), [_level_key(s) for s in levels], "scene",
                                      BOOTSTRAP_RESAMPLES, cfg.seed),
+            "headline": headline_comparisons(per_scene, ids, list(fusers), levels, BOOTSTRAP_RESAMPLES, cfg.seed),
         },
         "per_scene": per_scene,
         "timing": {},
@@ -707,6 +768,16 @@ def results_markdown(results: dict) -> str:
                 t = res["scene"].get(s, {}).get(m)
                 vals.append("–" if t is None else _f(t["all"] if c == "all" else t["classes"][c]["iou"]))
         L.append(f"| {name} | " + " | ".join(vals) + " |")
+    head_rows = results.get("comparisons", {}).get("headline") or {}
+    if head_rows:
+        L += ["", "The paper's headline: NeMO at the largest noise level against the noise-free baselines "
+                  "(the same paired bootstrap):", "",
+              "| Difference | Δ All | 95 % interval | share of resamples with Δ ≤ 0 |", "|---|---|---|---|"]
+        for k, r in head_rows.items():
+            (a, la), (b, lb) = (x.split("@") for x in k.split(" - "))
+            lo, hi = r["ci95"]
+            L.append(f"| {method_label(a)} [{la}, {la}] − {method_label(b)} [{lb}, {lb}] | {_signed(r['delta'])} | "
+                     f"[{_signed(lo)}, {_signed(hi)}] | {'–' if r['p_le_0'] is None else format(r['p_le_0'], '.2f')} |")
     if len(lvls) > 1:
         L += ["", "Per-timestamp ego BEV All mIoU under the same noise:", "",
               "| Method | " + " | ".join(f"[{s}, {s}]" for s in lvls) + " |", "|---|" + "---|" * len(lvls)]
@@ -721,6 +792,10 @@ def results_markdown(results: dict) -> str:
           f"- dataset: `{cfg['dataset']}`, split `{cfg['split']}`: {', '.join(cfg['scene_ids'])}",
           f"- predictions: {cfg['predictions'].get('kind')} `{cfg['predictions'].get('predictions')}`",
           f"- noise levels {cfg['noise_levels']}, seed {cfg['seed']}"]
+    if cfg.get("registration"):
+        r = cfg["registration"]
+        L.append(f"- registration (+ reg rows): search ±{r['radius']:g} m across, ±{r['along']:g} m along, "
+                 f"yaw {', '.join(f'{a:+g}' for a in r['angles'])} deg; prior {r['prior']:g}, min gain {r['min_gain']:g}")
     for m, d in cfg["checkpoints"].items():
         L.append(f"- {method_label(m)}: `{d['path']}` sha256 `{d['sha256'][:16]}…`")
     if tm:

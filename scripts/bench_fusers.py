@@ -20,14 +20,12 @@ import math
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from bddmap.annotation import load_annotation
 from bddmap.benchmark import _level_key, _split_ids, raster_style, read_bev_predictions, score_scene
-from bddmap.geometry import BevGrid
 from bddmap.metrics_iou import IoUAccumulator
-from bddmap.nemo.baselines import Maxpool, Overwrite
+from bddmap.nemo.baselines import Maxpool, Overwrite, RangeWeightedMean
 from bddmap.nemo.model import FuserBase
 from bddmap.nemo.predictions import ground_truth_path
 
@@ -53,30 +51,6 @@ class ScaledOverwrite(Overwrite):
 
     def to_probs(self, state):
         return torch.cat([state[:, :1] * self.s, state[:, 1:]], 1)
-
-
-class RangeWeightedMean(FuserBase):
-    """Running mean with weights ``exp(-d / L)``, d = distance (m) of the cell from the ego origin in the
-    frame that saw it (state: weighted mean probabilities + total weight); ``L = inf``: the plain running mean."""
-
-    state_channels = 5
-
-    def __init__(self, grid: BevGrid, length: float):
-        super().__init__()
-        d = np.linalg.norm(grid.cell_centres_ego(), axis=-1)
-        self.register_buffer("weight", torch.from_numpy(np.exp(-d / float(length))).float(), persistent=False)
-
-    def prepare(self, bev, mask):  # the weight travels with the frame as a fifth channel
-        return torch.cat([bev, self.weight.expand(bev.shape[0], 1, *self.weight.shape)], 1)
-
-    def combine(self, hist, hist_obs, cur, cur_mask):
-        w = cur[:, 4:5]
-        w0 = torch.where((hist_obs > 0.5)[:, None], hist[:, 4:5], torch.zeros_like(w))
-        st = torch.cat([(hist[:, :4] * w0 + cur[:, :4] * w) / (w0 + w).clamp_min(1e-12), w0 + w], 1)
-        return torch.where(cur_mask[:, None], st, hist)
-
-    def to_probs(self, state):
-        return state[:, :4]
 
 
 def main() -> int:

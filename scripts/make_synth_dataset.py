@@ -10,8 +10,9 @@
    accordingly (into the ego frame of the nearest true pose, back out with that
    frame's estimated pose) and written as the clip's ``annotation.json``.  The
    per-frame ground truth in the ego grid is then the truth itself.
-4. ``bddmap train --stage frontend`` and ``--stage fusion`` (cpu preset), with time budgets.
-5. ``bddmap benchmark`` on the val split: Overwrite, Maxpool, NeMO at pose noise 0, 0.1, 0.5.
+4. ``bddmap train --stage frontend --augment`` and ``--stage fusion`` (cpu preset), with time budgets.
+5. ``bddmap benchmark --register`` on the val split: Overwrite, Maxpool, NeMO at pose noise 0, 0.1,
+   0.5, each also at the poses refined by frame-to-frame registration (rows "+ reg").
 
     .venv/bin/python scripts/make_synth_dataset.py --out runs/synth [--train 40 --val 8] [--full]
 
@@ -111,6 +112,9 @@ def main() -> int:
     ap.add_argument("--keep-frontend", action="store_true",
                     help="reuse DATASET/checkpoints/frontend.pt when it exists (train only the fusion)")
     ap.add_argument("--skip-train", action="store_true", help="only Overwrite and Maxpool (no NeMO) in the benchmark")
+    ap.add_argument("--no-augment", action="store_true",
+                    help="train the frontend without --augment (mirrored frames, brightness/contrast jitter); "
+                         "augmenting gains ~2 points of frontend val mIoU on the default dataset")
     args = ap.parse_args()
     if args.full:
         args.duration, args.size = 40.0, "1280x720"
@@ -145,14 +149,15 @@ def main() -> int:
     if args.keep_frontend and frontend.is_file():
         print(f"keeping the frontend {frontend}")
     else:
-        sh("train", ds, "--stage", "frontend", "--minutes", args.frontend_minutes, "--threads", 1, "--quiet")
+        sh("train", ds, "--stage", "frontend", "--minutes", args.frontend_minutes, "--threads", 1,
+           *([] if args.no_augment else ["--augment"]), "--quiet")
     if not args.skip_train:
         sh("train", ds, "--stage", "fusion", "--minutes", args.fusion_minutes, "--threads", 1,
            "--class-weight", args.class_weight, "--pose-noise", args.pose_noise, "--quiet")
         methods += ",nemo"
         extra = ["--checkpoint", ds / "checkpoints" / "fusion.pt"]
     sh("benchmark", ds, "--split", "val", "--methods", methods, "--noise", args.noise,
-       "--frontend", ds / "checkpoints" / "frontend.pt", *extra, "--quiet")
+       "--frontend", ds / "checkpoints" / "frontend.pt", *extra, "--register", "--quiet")
     print((ds / "benchmark" / "results.md").read_text())
     print(f"make_synth_dataset: done in {(time.time() - t0) / 60:.1f} min; results in {ds / 'benchmark'}")
     return 0

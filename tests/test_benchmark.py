@@ -347,3 +347,38 @@ def test_ground_truth_beside_the_predictions_wins(tmp_path):
     assert res["per_scene"]["scene0"]["annotation"].endswith("preds/scene0.annotation.json")
     ped = res["results"]["scene"]["0"]["overwrite"]["classes"]["ped_crossing"]
     assert ped["intersection"] == 0 and ped["union"] > 0  # predicted crossings are now false positives
+
+
+def test_register_adds_refined_pose_rows_and_the_headline(tmp_path):
+    from bddmap.nemo import NeMO, preset, save_checkpoint
+
+    torch.manual_seed(0)
+    ds, pred = make_dataset(tmp_path, prob_noise=0.3)
+    ck = save_checkpoint(tmp_path / "nemo.pt", NeMO(preset("cpu")), {"note": "untrained"})
+    out = tmp_path / "out"
+    rc = main(["benchmark", str(ds), "--predictions", str(pred), "--checkpoint", str(ck), "--noise", "0,0.5",
+               "--register", "--out", str(out), "--quiet", "--figures", "1"])
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    keys = ["overwrite", "maxpool", "nemo", "overwrite+reg", "maxpool+reg", "nemo+reg"]
+    assert res["config"]["methods"] == keys and list(res["results"]["scene"]["0.5"]) == keys
+    assert res["config"]["registration"]["methods"] == ["maxpool+reg", "nemo+reg", "overwrite+reg"]
+    sc = res["results"]["scene"]["0.5"]
+    # the refined poses undo part of the noise: every method gains, and NeMO+reg = Overwrite+reg (untrained = prior)
+    for m in ("overwrite", "maxpool", "nemo"):
+        assert sc[m + "+reg"]["all"] > sc[m]["all"] + 2, m
+    comp = res["comparisons"]["scene"]["0.5"]
+    for k in ("nemo+reg - overwrite+reg", "maxpool+reg - overwrite+reg", "overwrite+reg - overwrite", "nemo+reg - nemo"):
+        assert k in comp, k
+    assert comp["overwrite+reg - overwrite"]["delta"] > 0
+    head = res["comparisons"]["headline"]
+    assert set(head) == {"nemo@0.5 - overwrite@0", "nemo@0.5 - maxpool@0", "nemo+reg@0.5 - overwrite@0",
+                         "nemo+reg@0.5 - maxpool@0"}
+    want = sc["nemo+reg"]["all"] - res["results"]["scene"]["0"]["maxpool"]["all"]
+    assert head["nemo+reg@0.5 - maxpool@0"]["delta"] == pytest.approx(want, abs=1e-6)
+    md = (out / "results.md").read_text()
+    assert "| Overwrite + reg |" in md and "NeMO + reg [0.5, 0.5] − Maxpool [0, 0]" in md and "registration" in md
+    # without 0 among the levels there is no headline
+    res2 = run_benchmark(BenchmarkConfig(ds, methods=("overwrite",), noise=(0.5,), predictions=pred,
+                                         out=tmp_path / "o2", quiet=True, figures=0))
+    assert res2["comparisons"]["headline"] == {}

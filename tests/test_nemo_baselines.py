@@ -69,3 +69,22 @@ def test_baselines_forward_clip_matches_stream():
         r0, c0 = plane.origin[0].tolist()
         assert torch.allclose(s.map.get_window(r0, c0, 12, 12)[:4], out.logits[0])
         assert int(out.observed.sum()) == 16 + 8
+
+
+def test_range_weighted_mean_weights_views_by_distance():
+    import math
+
+    import numpy as np
+
+    from bddmap.nemo import RangeWeightedMean
+
+    a, b, mask2 = frames()
+    (p1, _), _ = run(RangeWeightedMean(G, math.inf))
+    # L = inf: the plain mean where both frames saw the cell (rows 0-1 from P1), frame 1 alone elsewhere
+    assert torch.allclose(p1[:, 0, 1:], (a[:, 2, 1:] + b[:, 2, 1:]) / 2, atol=1e-6)
+    assert torch.allclose(p1[:, 2:], a[:, 2:], atol=1e-6)
+    (q1, _), _ = run(RangeWeightedMean(G, 2.0))
+    d = np.linalg.norm(G.cell_centres_ego(), axis=-1)
+    w1, w2 = math.exp(-d[0, 1] / 2.0), math.exp(-d[2, 1] / 2.0)  # frame 1 saw it at row 0, frame 2 at row 2
+    want = (w1 * a[:, 0, 1] + w2 * b[:, 2, 1]) / (w1 + w2)
+    assert torch.allclose(q1[:, 0, 1], want, atol=1e-6)

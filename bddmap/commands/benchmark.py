@@ -46,6 +46,14 @@ def _ablation(text: str) -> tuple[str, Path]:
     return name, Path(path)
 
 
+def _registration(on: bool):
+    if not on:
+        return None
+    from ..nemo.register import Registration  # torch: imported only when asked for
+
+    return Registration()
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", type=Path, metavar="DATASET", help="dataset folder (splits.json, clips/<id>/annotation.json)")
     p.add_argument("--split", choices=("val", "train"), default="val", help="which split to score (default val)")
@@ -66,6 +74,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the pose noise (default 0)")
     p.add_argument("--figures", type=int, default=3, metavar="K", help="scenes drawn as map figures (default 3)")
     p.add_argument("--limit", type=positive_int, metavar="K", help="only the first K scenes of the split")
+    p.add_argument("--register", action="store_true",
+                   help="also run every method with each frame's pose refined against the map so far "
+                        "(rows '+ reg'; bddmap.nemo.register, data_spec/benchmark.md)")
     add_quiet(p)
 
 
@@ -86,7 +97,7 @@ def run(args) -> int:
     cfg = BenchmarkConfig(dataset=args.dataset, split=args.split, methods=tuple(methods), noise=tuple(args.noise),
                           checkpoint=args.checkpoint, frontend=args.frontend, predictions=args.predictions,
                           ablations=abl, out=args.out, seed=args.seed, quiet=args.quiet,
-                          figures=max(0, args.figures), limit=args.limit)
+                          figures=max(0, args.figures), limit=args.limit, register=_registration(args.register))
     try:
         cfg.check()
     except ValueError as e:

@@ -16,7 +16,7 @@ import importlib
 # Names are imported on first use (PEP 562), so ``import bddmap.nemo.config`` (the
 # CLI does, to list ablations) does not pay for importing torch.
 _WHERE = {
-    "Maxpool": "baselines", "Overwrite": "baselines",
+    "Maxpool": "baselines", "Overwrite": "baselines", "RangeWeightedMean": "baselines",
     "ClipPlane": "bigmap", "PlaneSpec": "bigmap", "TiledMap": "bigmap",
     "load_checkpoint": "checkpoint", "load_into": "checkpoint", "save_checkpoint": "checkpoint",
     "ABLATIONS": "config", "PRESETS": "config", "NemoConfig": "config", "ablation": "config", "preset": "config",
@@ -42,6 +42,7 @@ __all__ = [
     "NemoConfig",
     "Overwrite",
     "PlaneSpec",
+    "RangeWeightedMean",
     "StreamFuser",
     "TiledMap",
     "ablation",

@@ -108,9 +108,11 @@ class FuserBase(nn.Module):
         """Training planes (rows x cols map cells) centred on each clip; poses (B, T, 3)."""
         return PlaneSpec.around(poses, bev_grid, rows, cols, self.map_resolution or bev_grid.resolution)
 
-    def stream(self, bev_grid: BevGrid = BevGrid(), tile: int | None = None) -> "StreamFuser":
-        """A :class:`StreamFuser` over this fuser (puts the module in eval mode)."""
-        return StreamFuser(self, bev_grid, self.map_resolution, tile or getattr(getattr(self, "cfg", None), "tile", 64))
+    def stream(self, bev_grid: BevGrid = BevGrid(), tile: int | None = None, register=None) -> "StreamFuser":
+        """A :class:`StreamFuser` over this fuser (puts the module in eval mode); ``register``: a
+        :class:`~bddmap.nemo.register.Registration` to refine every pose against the map first."""
+        return StreamFuser(self, bev_grid, self.map_resolution, tile or getattr(getattr(self, "cfg", None), "tile", 64),
+                           register)
 
 
 # --------------------------------------------------------------------------- the step
@@ -328,19 +330,44 @@ class StreamFuser:
     gives the scene map on ``PixelmapGrid.covering(*bounds, resolution)``
     (north-up).  Unobserved cells are all-zero.  The fuser is put in eval mode
     and runs without autograd.
+
+    With ``register`` (a :class:`~bddmap.nemo.register.Registration`) each
+    frame's pose is first refined (:func:`~bddmap.nemo.register.refine_pose`)
+    against a reference map grown beside the fuser's own: the range-weighted
+    mean of the frames' bev inputs (class probabilities) at their refined poses
+    (:class:`~bddmap.nemo.baselines.RangeWeightedMean`).  The reference does
+    not depend on the fuser, so every fuser given the same frames writes them
+    at the same refined poses.  ``pose`` is the pose the last frame was
+    written with and ``registration`` what the search found.
     """
 
-    def __init__(self, fuser: FuserBase, bev_grid: BevGrid = BevGrid(), resolution: float | None = None, tile: int = 64):
+    def __init__(self, fuser: FuserBase, bev_grid: BevGrid = BevGrid(), resolution: float | None = None, tile: int = 64,
+                 register=None):
         self.fuser = fuser.eval()
         self.bev_grid = bev_grid
         self.resolution = float(resolution or bev_grid.resolution)
         self.tile = int(tile)
+        if register is not None:
+            register.check()
+            if abs(self.resolution - bev_grid.resolution) > 1e-9:
+                raise ValueError("registration needs the map at the bev grid's resolution")
+        self.register = register
+        self._reference = None
+        if register is not None:
+            from .baselines import RangeWeightedMean
+
+            ref = RangeWeightedMean(bev_grid, register.reference_length, fuser.num_classes)
+            self._reference = StreamFuser(ref, bev_grid, self.resolution, self.tile)
         self.reset()
 
     def reset(self) -> None:
         """Forget the map (start a new scene)."""
         self.map = TiledMap(self.fuser.state_channels + 1, self.resolution, self.tile)
         self.frames = 0
+        self.pose = None
+        self.registration = None
+        if self._reference is not None:
+            self._reference.reset()
 
     @torch.no_grad()
     def step(self, bev, pose, mask=None) -> int:
@@ -348,12 +375,23 @@ class StreamFuser:
         x = torch.as_tensor(np.asarray(bev) if not torch.is_tensor(bev) else bev, dtype=torch.float32)[None]
         m = None if mask is None else torch.as_tensor(np.asarray(mask) if not torch.is_tensor(mask) else mask).bool()[None]
         p = torch.as_tensor(np.asarray(pose, dtype=float) if not torch.is_tensor(pose) else pose, dtype=torch.float64)[None]
+        if self.register is not None and self.frames > 0:
+            from .register import refine_pose
+
+            q, self.registration = refine_pose(self._reference.read, x[0], None if m is None else m[0],
+                                               p[0].numpy(), self.bev_grid, self.register)
+            p = torch.from_numpy(q)[None]
         res = fuse_step(self.fuser, self.map, x, m, p, self.bev_grid)
+        if self._reference is not None:
+            self._reference.step(x[0], p[0], None if m is None else m[0])
         self.frames += 1
+        self.pose = p[0].numpy().copy()
         return int(res.covered.sum())
 
     @torch.no_grad()
-    def _read_probs(self, world_xy: torch.Tensor):
+    def read(self, world_xy: torch.Tensor):
+        """The map at world points (H, W, 2): class probabilities (C, H, W) (zeros where unobserved)
+        and the observed mask (H, W)."""
         got = self.map.read(world_xy)[None]
         S = self.fuser.state_channels
         obs = got[:, S]
@@ -363,7 +401,7 @@ class StreamFuser:
     def read_ego(self, pose, return_mask: bool = False):
         """Class probabilities (C, Hb, Wb) of the map seen from ``pose``; zeros where unobserved."""
         p = torch.as_tensor(np.asarray(pose, dtype=float) if not torch.is_tensor(pose) else pose, dtype=torch.float64)
-        probs, obs = self._read_probs(bev_world_xy(p, self.bev_grid))
+        probs, obs = self.read(bev_world_xy(p, self.bev_grid))
         return (probs, obs) if return_mask else probs
 
     @staticmethod
@@ -387,7 +425,7 @@ class StreamFuser:
         for r0 in range(0, g.height, strip):
             rows = torch.arange(r0, min(r0 + strip, g.height), dtype=torch.float64)
             xy = torch.stack(torch.meshgrid(g.x0 + cols * r, g.y0 - rows * r, indexing="xy"), -1)
-            p, o = self._read_probs(xy)
+            p, o = self.read(xy)
             out[:, r0 : r0 + len(rows)] = p
             seen[r0 : r0 + len(rows)] = o
         return (out, seen) if return_mask else out

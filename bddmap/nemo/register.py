@@ -1,0 +1,231 @@
+"""Frame-to-map registration: poses refined by making the frames' road elements agree.
+
+The coarse matching of NeMO places a frame where its pose says; when the pose
+is noisy (BDD's phone GPS, or the benchmark's injected noise) each frame lands
+up to a few cells off, and no per-cell fusion undoes a shift of a 2-cell line.
+
+:func:`refine_pose` (one frame against a map) searches rigid corrections of
+the pose:
+
+* rotations: ``angles`` (degrees) added to the yaw, about the ego origin;
+* translations: every whole-cell shift within ``along`` / ``radius`` metres
+  along / across the track (the bev rows / columns).
+
+For each rotation the map is read (``read``, e.g. ``StreamFuser.read``:
+bilinear) on the bev grid grown by the search radius on every side, and the
+agreement of all shifts is one correlation (``torch.nn.functional.conv2d``)
+of the frame's element probabilities (channels 1.. inside its visibility
+mask, each cell weighted ``exp(-d / near_length)`` by its distance from the
+camera: near predictions are sharper) with the map's, normalised by the map's
+energy under the frame's footprint (normalised cross-correlation ``rho`` in
+[0, 1]).  The score is ``rho - prior (d / radius)^2 - angle_prior (a / max|a|)^2``:
+with equal agreement the measured pose wins, which keeps straight lane lines
+(flat along the track) from sliding.  The best shift is refined to sub-cell
+by a parabola through its neighbours on each axis.  The pose is kept when the
+frame has (almost) no elements, when less than ``min_overlap`` of its
+footprint is mapped, or when the best score does not beat the pose's by
+``min_gain``.
+
+:func:`refine_trajectory` (a whole sequence, offline) registers every frame
+against its predecessors and solves a small pose graph with a prior on every
+pose, so that no frame anchors the others; ``bddmap benchmark --register``
+uses it.  ``StreamFuser(..., register=Registration())`` is the online form
+(each frame against the map of the frames before it); it follows wherever the
+first frames put the map.
+
+Both work with any fuser (Overwrite, Maxpool, NeMO): a matching step in front
+of the fusion, not part of a fuser's weights.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..geometry import BevGrid
+from .bigmap import bev_world_xy
+
+__all__ = ["Registration", "refine_pose"]
+
+
+@dataclass(frozen=True)
+class Registration:
+    """Search space and acceptance rule of :func:`refine_pose` (module docstring)."""
+
+    radius: float = 1.2  # metres, half-width of the search across the track (ego y)
+    along: float = 1.2  # metres, half-width of the search along the track (ego x)
+    angles: tuple = (-1.0, -0.5, 0.0, 0.5, 1.0)  # degrees added to the yaw
+    prior: float = 0.5  # score penalty of a translation of ``radius`` metres (quadratic in the distance)
+    angle_prior: float = 0.5  # score penalty of the largest angle (quadratic)
+    min_overlap: float = 0.3  # share of the frame's footprint already mapped
+    min_elements: float = 20.0  # summed element probability of the frame (cells)
+    min_gain: float = 0.03  # the best correction's score minus the pose's must exceed this
+    reference_length: float = 10.0  # metres: L of the reference map's range weights exp(-d / L)
+    near_length: float = 5.0  # metres: the frame's cells weigh exp(-d / L) in the correlation (near = sharper)
+
+    def check(self) -> None:
+        if not all(r >= 0 and math.isfinite(r) for r in (self.radius, self.along)):
+            raise ValueError("registration radius and along must be non-negative numbers of metres")
+        if not self.angles or any(not math.isfinite(a) for a in self.angles):
+            raise ValueError("registration angles must be finite degrees (at least one)")
+        if not (self.reference_length > 0 and self.near_length > 0):
+            raise ValueError("registration reference_length and near_length must be positive metres (inf: no weights)")
+        if not (self.prior >= 0 and self.angle_prior >= 0 and 0 <= self.min_overlap <= 1 and self.min_elements >= 0 and self.min_gain >= 0):
+            raise ValueError("registration prior, min_overlap, min_elements and min_gain must be non-negative "
+                             "(min_overlap at most 1)")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["angles"] = [float(a) for a in self.angles]
+        return d
+
+
+def _grown(bev: BevGrid, rows: int, cols: int) -> BevGrid:
+    """The bev grid with ``rows`` more rows before and after and ``cols`` more columns on each side
+    (the same cell centres, shifted indices)."""
+    return BevGrid(rows=bev.rows + 2 * rows, cols=bev.cols + 2 * cols, resolution=bev.resolution,
+                   x_min=bev.x_min - rows * bev.resolution)
+
+
+def _parabola(a: float, b: float, c: float) -> float:
+    """Offset in [-0.5, 0.5] of the vertex of the parabola through (-1, a), (0, b), (1, c)."""
+    den = a - 2 * b + c
+    if den >= 0:  # not a maximum
+        return 0.0
+    return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
+
+
+@torch.no_grad()
+def refine_pose(read, probs: torch.Tensor, mask: torch.Tensor | None, pose, bev: BevGrid,
+                reg: Registration = Registration()) -> tuple[np.ndarray, dict]:
+    """The pose (3,) under which the frame best agrees with the map, and what was found.
+
+    Args:
+        read: ``read(world_xy (H, W, 2)) -> (probs (C, H, W), observed (H, W) bool)``, the map's
+            class probabilities (``StreamFuser.read``).
+        probs: (C, Hb, Wb) the frame's class probabilities (channel 0 = background); mask (Hb, Wb).
+        pose: (3,) world_from_ego (x, y, yaw) as measured.
+
+    Returns ``(pose, info)``; ``info``: ``applied`` (bool), ``reason`` when not applied,
+    ``dx``, ``dy`` (ego metres), ``dyaw`` (degrees), ``rho`` and ``rho0`` (best and the pose's).
+    """
+    pose = np.asarray(pose, dtype=np.float64).reshape(3)
+    p = torch.as_tensor(probs, dtype=torch.float32)
+    m = torch.ones(p.shape[1:], dtype=torch.bool) if mask is None else torch.as_tensor(mask).bool()
+    cur = p[1:] * m[None].float()
+    if float(cur.sum()) < reg.min_elements:
+        return pose, {"applied": False, "reason": "few elements"}
+    res = bev.resolution
+    Ra, Rc = int(round(reg.along / res)), int(round(reg.radius / res))  # rows (along), columns (across)
+    big = _grown(bev, Ra, Rc)
+    w = m.float()
+    if math.isfinite(reg.near_length):
+        d = np.linalg.norm(bev.cell_centres_ego(), axis=-1)
+        w = w * torch.from_numpy(np.exp(-d / reg.near_length)).float()
+    mf = w[None, None]
+    e_cur = float((w * (cur * cur).sum(0)).sum())
+    kern = cur * w[None]
+    angles = [float(a) for a in reg.angles]
+    amax = max((abs(a) for a in angles), default=0.0)
+    sa = torch.arange(-Ra, Ra + 1, dtype=torch.float64) * res
+    sc = torch.arange(-Rc, Rc + 1, dtype=torch.float64) * res
+    d2 = (sa[:, None] ** 2 + sc[None, :] ** 2) / max(reg.radius, res) ** 2  # (2Ra+1, 2Rc+1)
+    best = rho0 = score0 = None
+    for a in sorted(angles, key=abs):  # the pose's own angle (nearest 0) first
+        pa = pose.copy()
+        pa[2] += math.radians(a)
+        hp, obs = read(bev_world_xy(torch.from_numpy(pa), big))
+        hist = hp[1:].float()
+        if rho0 is None:
+            overlap = float((obs[Ra: Ra + bev.rows, Rc: Rc + bev.cols] & m).sum()) / max(int(m.sum()), 1)
+            if overlap < reg.min_overlap:
+                return pose, {"applied": False, "reason": "little overlap", "overlap": overlap}
+        num = F.conv2d(hist[None], kern[None])[0, 0].double()  # (2Ra+1, 2Rc+1)
+        den = F.conv2d((hist * hist).sum(0, keepdim=True)[None], mf)[0, 0].double()
+        rho = num / torch.sqrt(den * e_cur).clamp_min(1e-9)
+        score = rho - reg.prior * d2 - reg.angle_prior * ((abs(a) / amax) ** 2 if amax > 0 else 0.0)
+        if rho0 is None:
+            rho0, score0, surf0 = float(rho[Ra, Rc]), float(score[Ra, Rc]), rho
+        i, j = divmod(int(torch.argmax(score)), 2 * Rc + 1)
+        if best is None or float(score[i, j]) > best[0]:
+            best = (float(score[i, j]), a, i, j, score, rho)
+    s, a, i, j, score, surf = best
+    rho_best = float(surf[i, j])
+    if s - score0 <= reg.min_gain:
+        return pose, {"applied": False, "reason": "no better match", "rho0": rho0,
+                      "curvature": _curvature(surf0, Ra, Rc, res)}
+    fi = _parabola(float(score[i - 1, j]), s, float(score[i + 1, j])) if 0 < i < 2 * Ra else 0.0
+    fj = _parabola(float(score[i, j - 1]), s, float(score[i, j + 1])) if 0 < j < 2 * Rc else 0.0
+    dv, du = (i - Ra) + fi, (j - Rc) + fj
+    # the frame's bev cell (v, u) matches the map at cell (v + dv, u + du) of the rotated pose: rows run
+    # against ego x and columns against ego y, so the ego origin moves by (-dv, -du) cells
+    dx, dy = -dv * res, -du * res
+    yaw = pose[2] + math.radians(a)
+    c, sn = math.cos(yaw), math.sin(yaw)
+    out = np.array([pose[0] + c * dx - sn * dy, pose[1] + sn * dx + c * dy, yaw])
+    return out, {"applied": True, "dx": dx, "dy": dy, "dyaw": a, "rho": rho_best, "rho0": rho0,
+                 "curvature": _curvature(surf, i, j, res)}
+
+
+def _curvature(rho: torch.Tensor, i: int, j: int, res: float) -> tuple[float, float]:
+    """How sharply the agreement falls off around (i, j), along and across (1/m^2, >= 0; 0 at the edge)."""
+    n, m = rho.shape
+    r0 = float(rho[i, j])
+    along = max(0.0, -(float(rho[i - 1, j]) - 2 * r0 + float(rho[i + 1, j]))) / res**2 if 0 < i < n - 1 else 0.0
+    across = max(0.0, -(float(rho[i, j - 1]) - 2 * r0 + float(rho[i, j + 1]))) / res**2 if 0 < j < m - 1 else 0.0
+    return along, across
+
+
+def refine_trajectory(probs, masks, poses, bev: BevGrid, reg: Registration = Registration(), neighbours: int = 3,
+                      sigma: float = 0.5, kappa: float = 10.0) -> tuple[np.ndarray, dict]:
+    """Poses (N, 3) of a whole frame sequence refined together (a small pose graph), and statistics.
+
+    Each frame is registered (:func:`refine_pose`, yaw fixed, no acceptance threshold) against each of
+    its ``neighbours`` predecessors alone, giving a relative offset ``r_ts`` of its position correction
+    against theirs (``d_t - d_s = r_ts``) and an information matrix from how sharply the agreement falls
+    off along and across the track (``kappa`` x curvature: straight solid lines pin the lateral offset
+    and leave the along-track one free).  The corrections ``d`` (N, 2) minimise
+    ``sum |d_t|^2 / sigma^2 + sum (d_t - d_s - r_ts)^T I_ts (d_t - d_s - r_ts)``: the prior keeps the
+    sequence where the poses put it on average (no anchoring on the first frame), the relative terms
+    make neighbouring frames agree.  ``sigma`` (m): the expected pose error.  Yaw is not refined.
+    """
+    from .baselines import RangeWeightedMean
+    from .model import StreamFuser
+
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    n = len(poses)
+    pair = Registration(**{**reg.to_dict(), "angles": (0.0,), "min_gain": 0.0})
+    A = np.eye(2 * n) / sigma**2
+    b = np.zeros(2 * n)
+    used = 0
+    ref = StreamFuser(RangeWeightedMean(bev, reg.reference_length), bev)
+    for t in range(1, n):
+        pt = torch.as_tensor(np.asarray(probs[t]), dtype=torch.float32)
+        mt = None if masks is None else torch.as_tensor(np.asarray(masks[t])).bool()
+        for s_ in range(max(0, t - neighbours), t):
+            ref.reset()
+            ref.step(torch.as_tensor(np.asarray(probs[s_]), dtype=torch.float32), poses[s_],
+                     None if masks is None else torch.as_tensor(np.asarray(masks[s_])).bool())
+            q, info = refine_pose(ref.read, pt, mt, poses[t], bev, pair)
+            if "curvature" not in info:  # few elements or little overlap: no measurement
+                continue
+            r = q[:2] - poses[t, :2]
+            c, sn = math.cos(poses[t, 2]), math.sin(poses[t, 2])
+            Rm = np.array([[c, -sn], [sn, c]])
+            I = kappa * Rm @ np.diag(info["curvature"]) @ Rm.T
+            it, is_ = slice(2 * t, 2 * t + 2), slice(2 * s_, 2 * s_ + 2)
+            A[it, it] += I
+            A[is_, is_] += I
+            A[it, is_] -= I
+            A[is_, it] -= I
+            b[it] += I @ r
+            b[is_] -= I @ r
+            used += 1
+    d = np.linalg.solve(A, b).reshape(n, 2)
+    out = poses.copy()
+    out[:, :2] += d
+    return out, {"pairs": used, "mean_shift_m": float(np.linalg.norm(d, axis=1).mean()) if n else 0.0}
