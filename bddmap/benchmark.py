@@ -234,6 +234,7 @@ class SceneScore:
     fusion_s: float = 0.0
     scoring_s: float = 0.0
     method_s: dict = field(default_factory=dict)  # method -> fusion seconds (step + read_ego + render)
+    registration_s: float = 0.0  # refine_trajectory, once per level (not in fusion_s)
 
 
 def score_scene(preds: BevPredictions, ann: Annotation, fusers: dict, levels: list[float], seed: int,
@@ -275,12 +276,14 @@ def score_scene(preds: BevPredictions, ann: Annotation, fusers: dict, levels: li
         key = _level_key(sigma)
         refined: dict = {}  # Registration -> the refined trajectory, once per level
         for name, fuser in fusers.items():
-            t1 = time.perf_counter()
             reg = (register or {}).get(name)
             if reg is not None and reg not in refined:
                 from .nemo.register import refine_trajectory
 
+                t1 = time.perf_counter()
                 refined[reg] = refine_trajectory(preds.probs, mask, measured, bev, reg)[0]
+                out.registration_s += time.perf_counter() - t1
+            t1 = time.perf_counter()
             poses = measured if reg is None else refined[reg]
             s = fuser.stream(bev)
             ego = np.zeros((n, bev.rows, bev.cols), np.uint8)
@@ -560,7 +563,7 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
     per_scene: dict = {}
     kept: list[SceneScore] = []
     frontends, grids, styles = set(), {}, {}
-    fusion_s = scoring_s = load_s = 0.0
+    fusion_s = scoring_s = load_s = registration_s = 0.0
     method_s: dict = {}
     frames_total = 0
     for i, cid in enumerate(ids):
@@ -583,6 +586,7 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
         for m, v in sc.method_s.items():
             method_s[m] = method_s.get(m, 0.0) + v
         scoring_s += sc.scoring_s
+        registration_s += sc.registration_s
         frames_total += sc.frames
         ps = {"frames": sc.frames, "cells_evaluated": sc.cells, "annotation": str(ann_path), "ego": {}, "scene": {}}
         for (table, lv, m), (inter, union) in sc.counts.items():
@@ -665,7 +669,8 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
     fig_s = time.perf_counter() - t0
     results["timing"] = {"total_s": round(time.perf_counter() - t_start, 3), "load_s": round(load_s, 3),
                          "fusion_s": round(fusion_s, 3),
-                         "fusion_s_per_method": {m: round(v, 3) for m, v in method_s.items()}, "scoring_s": round(scoring_s, 3),
+                         "fusion_s_per_method": {m: round(v, 3) for m, v in method_s.items()},
+                         "registration_s": round(registration_s, 3), "scoring_s": round(scoring_s, 3),
                          "figures_s": round(fig_s, 3), "scenes": len(ids), "frames": frames_total,
                          "fusion_runs": len(ids) * len(levels) * len(fusers)}
     md = results_markdown(results)

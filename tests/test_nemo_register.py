@@ -160,3 +160,16 @@ def test_bad_settings_are_refused(bad):
 def test_registration_needs_the_bev_resolution():
     with pytest.raises(ValueError, match="resolution"):
         Overwrite(map_resolution=0.15).stream(G, register=Registration())
+
+
+def test_refine_trajectory_refuses_inconsistent_inputs():
+    poses = true_poses(3)
+    probs = np.stack([frame(p).numpy() for p in poses])
+    with pytest.raises(ValueError, match="3 poses but 2 frames"):
+        refine_trajectory(probs[:2], None, poses, G)
+    bad = poses.copy()
+    bad[1, 0] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        refine_trajectory(probs, None, bad, G)
+    with pytest.raises(ValueError, match="sigma"):
+        refine_trajectory(probs, None, poses, G, sigma=0.0)

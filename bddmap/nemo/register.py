@@ -49,12 +49,13 @@ import torch.nn.functional as F
 from ..geometry import BevGrid
 from .bigmap import bev_world_xy
 
-__all__ = ["Registration", "refine_pose"]
+__all__ = ["Registration", "refine_pose", "refine_trajectory"]
 
 
 @dataclass(frozen=True)
 class Registration:
-    """Search space and acceptance rule of :func:`refine_pose` (module docstring)."""
+    """Search space and acceptance rule of :func:`refine_pose` (module docstring); :func:`refine_trajectory`
+    uses the same settings for its pair registrations, with the yaw fixed and no acceptance threshold."""
 
     radius: float = 1.2  # metres, half-width of the search across the track (ego y)
     along: float = 1.2  # metres, half-width of the search along the track (ego x)
@@ -74,7 +75,8 @@ class Registration:
             raise ValueError("registration angles must be finite degrees (at least one)")
         if not (self.reference_length > 0 and self.near_length > 0):
             raise ValueError("registration reference_length and near_length must be positive metres (inf: no weights)")
-        if not (self.prior >= 0 and self.angle_prior >= 0 and 0 <= self.min_overlap <= 1 and self.min_elements >= 0 and self.min_gain >= 0):
+        if not (self.prior >= 0 and self.angle_prior >= 0 and 0 <= self.min_overlap <= 1
+                and self.min_elements >= 0 and self.min_gain >= 0):
             raise ValueError("registration prior, min_overlap, min_elements and min_gain must be non-negative "
                              "(min_overlap at most 1)")
 
@@ -196,8 +198,16 @@ def refine_trajectory(probs, masks, poses, bev: BevGrid, reg: Registration = Reg
     from .baselines import RangeWeightedMean
     from .model import StreamFuser
 
+    reg.check()
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     n = len(poses)
+    if len(probs) != n or (masks is not None and len(masks) != n):
+        raise ValueError(f"refine_trajectory: {n} poses but {len(probs)} frames"
+                         + ("" if masks is None else f" and {len(masks)} masks"))
+    if not np.isfinite(poses).all():
+        raise ValueError("refine_trajectory: the poses must be finite")
+    if not (sigma > 0 and kappa >= 0 and int(neighbours) >= 1):
+        raise ValueError("refine_trajectory: sigma must be positive, kappa non-negative, neighbours at least 1")
     pair = Registration(**{**reg.to_dict(), "angles": (0.0,), "min_gain": 0.0})
     A = np.eye(2 * n) / sigma**2
     b = np.zeros(2 * n)
