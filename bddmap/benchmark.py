@@ -228,7 +228,7 @@ class SceneScore:
     cells: int  # evaluated scene cells
     # (table, level key, method) -> (intersection (3,), union (3,))
     counts: dict = field(default_factory=dict)
-    maps: dict = field(default_factory=dict)  # method -> scene labels (first level only, when kept)
+    maps: dict = field(default_factory=dict)  # (level key, method) -> scene labels (first and last level, when kept)
     gt: np.ndarray | None = None
     region: np.ndarray | None = None
     fusion_s: float = 0.0
@@ -295,8 +295,8 @@ def score_scene(preds: BevPredictions, ann: Annotation, fusers: dict, levels: li
             t2 = time.perf_counter()
             out.counts[("ego", key, name)] = counts_from_confusion(confusion(ego, gt_ego, mask))
             out.counts[("scene", key, name)] = counts_from_confusion(confusion(lab, gt_scene, region))
-            if keep_maps and li == 0:
-                out.maps[name] = lab
+            if keep_maps and li in (0, len(levels) - 1):
+                out.maps[(key, name)] = lab
             t3 = time.perf_counter()
             out.fusion_s += t2 - t1
             out.method_s[name] = out.method_s.get(name, 0.0) + (t2 - t1)
@@ -851,17 +851,17 @@ def _write_figures(out_dir: Path, results: dict, kept: list[SceneScore], levels:
     from .figures import colorize, line_plot, panels
 
     names = []
+    first, last = _level_key(levels[0]), _level_key(levels[-1])
     for sc in kept:
-        items = [("ground truth", colorize(sc.gt, sc.region))]
-        for m, lab in sc.maps.items():
-            if m.startswith("nemo:"):
-                continue
-            items.append((method_label(m), colorize(lab, sc.region)))
-        lv = _level_key(levels[0])
-        img = panels(items, title=f"{sc.clip_id}: scene map (pose noise {lv})")
-        name = f"maps_{sc.clip_id}.png"
-        write_image(out_dir / name, img)
-        names.append(name)
+        for lv in dict.fromkeys((first, last)):  # the first level, and the last one if it differs
+            items = [("ground truth", colorize(sc.gt, sc.region))]
+            for (k, m), lab in sc.maps.items():
+                if k == lv and not m.startswith("nemo:"):
+                    items.append((method_label(m), colorize(lab, sc.region)))
+            img = panels(items, title=f"{sc.clip_id}: scene map (pose noise {lv})")
+            name = f"maps_{sc.clip_id}.png" if lv == first else f"maps_{sc.clip_id}_noise{lv}.png"
+            write_image(out_dir / name, img)
+            names.append(name)
     scene = results["results"]["scene"]
     series = {}
     for m in _main_methods(results["config"]["methods"]):

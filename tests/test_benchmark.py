@@ -95,7 +95,9 @@ def noisy_run(tmp_path_factory):
 def test_end_to_end_outputs(noisy_run, capsys):
     out, res = noisy_run
     assert (out / "results.md").is_file()
-    for f in ("maps_scene0.png", "maps_scene1.png", "noise.png"):
+    assert res["figures"] == ["maps_scene0.png", "maps_scene0_noise2.png", "maps_scene1.png", "maps_scene1_noise2.png",
+                              "noise.png"]
+    for f in res["figures"]:
         import cv2
 
         img = cv2.imread(str(out / f))
