@@ -628,7 +628,7 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
             "methods": sorted(registered), **cfg.register.to_dict(),
             "what": "the noisy poses of each scene refined together before fusion "
                     "(bddmap.nemo.register.refine_trajectory: each frame registered to its 3 predecessors, "
-                    "pose graph with a 0.5 m prior; yaw kept); the ego read uses the refined poses"},
+                    "pose graph with a 0.5 m prior, twice; yaw kept); the ego read uses the refined poses"},
         "bev_grids": [{"bev_grid": json.loads(k), "raster_style": v} for k, v in sorted(styles.items())],
         "scene_resolution": "the bev grid's resolution",
         "evaluation": {

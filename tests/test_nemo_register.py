@@ -173,3 +173,5 @@ def test_refine_trajectory_refuses_inconsistent_inputs():
         refine_trajectory(probs, None, bad, G)
     with pytest.raises(ValueError, match="sigma"):
         refine_trajectory(probs, None, poses, G, sigma=0.0)
+    with pytest.raises(ValueError, match="iterations"):
+        refine_trajectory(probs, None, poses, G, iterations=0)

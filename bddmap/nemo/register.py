@@ -183,7 +183,7 @@ def _curvature(rho: torch.Tensor, i: int, j: int, res: float) -> tuple[float, fl
 
 
 def refine_trajectory(probs, masks, poses, bev: BevGrid, reg: Registration = Registration(), neighbours: int = 3,
-                      sigma: float = 0.5, kappa: float = 10.0) -> tuple[np.ndarray, dict]:
+                      sigma: float = 0.5, kappa: float = 10.0, iterations: int = 2) -> tuple[np.ndarray, dict]:
     """Poses (N, 3) of a whole frame sequence refined together (a small pose graph), and statistics.
 
     Each frame is registered (:func:`refine_pose`, yaw fixed, no acceptance threshold) against each of
@@ -194,6 +194,8 @@ def refine_trajectory(probs, masks, poses, bev: BevGrid, reg: Registration = Reg
     ``sum |d_t|^2 / sigma^2 + sum (d_t - d_s - r_ts)^T I_ts (d_t - d_s - r_ts)``: the prior keeps the
     sequence where the poses put it on average (no anchoring on the first frame), the relative terms
     make neighbouring frames agree.  ``sigma`` (m): the expected pose error.  Yaw is not refined.
+    ``iterations`` > 1 registers the pairs again at the refined poses (the pair prior then shrinks
+    only what is left of their offsets) and solves again.
     """
     from .baselines import RangeWeightedMean
     from .model import StreamFuser
@@ -206,36 +208,41 @@ def refine_trajectory(probs, masks, poses, bev: BevGrid, reg: Registration = Reg
                          + ("" if masks is None else f" and {len(masks)} masks"))
     if not np.isfinite(poses).all():
         raise ValueError("refine_trajectory: the poses must be finite")
-    if not (sigma > 0 and kappa >= 0 and int(neighbours) >= 1):
-        raise ValueError("refine_trajectory: sigma must be positive, kappa non-negative, neighbours at least 1")
+    if not (sigma > 0 and kappa >= 0 and int(neighbours) >= 1 and int(iterations) >= 1):
+        raise ValueError("refine_trajectory: sigma must be positive, kappa non-negative, neighbours and "
+                         "iterations at least 1")
     pair = Registration(**{**reg.to_dict(), "angles": (0.0,), "min_gain": 0.0})
-    A = np.eye(2 * n) / sigma**2
-    b = np.zeros(2 * n)
-    used = 0
     ref = StreamFuser(RangeWeightedMean(bev, reg.reference_length), bev)
-    for t in range(1, n):
-        pt = torch.as_tensor(np.asarray(probs[t]), dtype=torch.float32)
-        mt = None if masks is None else torch.as_tensor(np.asarray(masks[t])).bool()
-        for s_ in range(max(0, t - neighbours), t):
-            ref.reset()
-            ref.step(torch.as_tensor(np.asarray(probs[s_]), dtype=torch.float32), poses[s_],
-                     None if masks is None else torch.as_tensor(np.asarray(masks[s_])).bool())
-            q, info = refine_pose(ref.read, pt, mt, poses[t], bev, pair)
-            if "curvature" not in info:  # few elements or little overlap: no measurement
-                continue
-            r = q[:2] - poses[t, :2]
-            c, sn = math.cos(poses[t, 2]), math.sin(poses[t, 2])
-            Rm = np.array([[c, -sn], [sn, c]])
-            I = kappa * Rm @ np.diag(info["curvature"]) @ Rm.T
-            it, is_ = slice(2 * t, 2 * t + 2), slice(2 * s_, 2 * s_ + 2)
-            A[it, it] += I
-            A[is_, is_] += I
-            A[it, is_] -= I
-            A[is_, it] -= I
-            b[it] += I @ r
-            b[is_] -= I @ r
-            used += 1
-    d = np.linalg.solve(A, b).reshape(n, 2)
+    frames = [torch.as_tensor(np.asarray(probs[t]), dtype=torch.float32) for t in range(n)]
+    fmask = [None if masks is None else torch.as_tensor(np.asarray(masks[t])).bool() for t in range(n)]
+    D = np.zeros((n, 2))  # corrections so far; each iteration registers the pairs at poses + D
+    used = 0
+    for _ in range(int(iterations)):
+        cur = poses.copy()
+        cur[:, :2] += D
+        A = np.eye(2 * n) / sigma**2
+        b = np.zeros(2 * n)
+        used = 0
+        for t in range(1, n):
+            for s_ in range(max(0, t - neighbours), t):
+                ref.reset()
+                ref.step(frames[s_], cur[s_], fmask[s_])
+                q, info = refine_pose(ref.read, frames[t], fmask[t], cur[t], bev, pair)
+                if "curvature" not in info:  # few elements or little overlap: no measurement
+                    continue
+                r = q[:2] - cur[t, :2] + D[t] - D[s_]  # D_t - D_s
+                c, sn = math.cos(cur[t, 2]), math.sin(cur[t, 2])
+                Rm = np.array([[c, -sn], [sn, c]])
+                I = kappa * Rm @ np.diag(info["curvature"]) @ Rm.T
+                it, is_ = slice(2 * t, 2 * t + 2), slice(2 * s_, 2 * s_ + 2)
+                A[it, it] += I
+                A[is_, is_] += I
+                A[it, is_] -= I
+                A[is_, it] -= I
+                b[it] += I @ r
+                b[is_] -= I @ r
+                used += 1
+        D = np.linalg.solve(A, b).reshape(n, 2)
     out = poses.copy()
-    out[:, :2] += d
-    return out, {"pairs": used, "mean_shift_m": float(np.linalg.norm(d, axis=1).mean()) if n else 0.0}
+    out[:, :2] += D
+    return out, {"pairs": used, "mean_shift_m": float(np.linalg.norm(D, axis=1).mean()) if n else 0.0}
