@@ -320,11 +320,20 @@ def compare_methods(per_scene: dict, ids: list[str], methods: list[str], levels:
     and Maxpool against Overwrite.  ``per_scene`` is ``results.json``'s; returns
     ``{level: {"<a> - <b>": {delta, ci95, p_le_0, resamples, scenes}}}``."""
     pairs = comparison_pairs(methods)
-    def counts(lv, m):  # (S, 2, C) per-scene intersection and union
-        return np.array([[per_scene[c][table][lv][m][k] for k in ("intersection", "union")] for c in ids], np.int64)
-
-    return {lv: {f"{a} - {b}": bootstrap_delta(counts(lv, a), counts(lv, b), resamples, seed) for a, b in pairs}
+    return {lv: {f"{a} - {b}": bootstrap_delta(_scene_counts(per_scene, ids, table, lv, a),
+                                               _scene_counts(per_scene, ids, table, lv, b), resamples, seed)
+                 for a, b in pairs}
             for lv in levels if pairs}
+
+
+def _scene_counts(per_scene: dict, ids: list[str], table: str, lv: str, m: str) -> np.ndarray:
+    """(S, 2, C) per-scene intersection and union of one method at one level (``results.json``'s ``per_scene``)."""
+    return np.array([[per_scene[c][table][lv][m][k] for k in ("intersection", "union")] for c in ids], np.int64)
+
+
+def _is_nemo(m: str) -> bool:
+    """A learned method key: ``nemo``, ``nemo:<ablation>``, either registered (``+reg``) or not."""
+    return m.removesuffix(REG) == "nemo" or m.startswith("nemo:")
 
 
 def comparison_pairs(methods) -> list[tuple[str, str]]:
@@ -332,7 +341,7 @@ def comparison_pairs(methods) -> list[tuple[str, str]]:
     against Overwrite; the same among the registered methods (``+reg``); every registered method
     against itself unregistered (what the registration gives)."""
     plain = [m for m in methods if not m.endswith(REG)]
-    learned = [m for m in plain if m == "nemo" or m.startswith("nemo:")]
+    learned = [m for m in plain if _is_nemo(m)]
     base = [m for m in ("overwrite", "maxpool") if m in plain]
     pairs = [(a, b) for a in learned for b in base] + ([("maxpool", "overwrite")] if len(base) == 2 else [])
     pairs += [(a + REG, b + REG) for a, b in pairs if a + REG in methods and b + REG in methods]
@@ -349,13 +358,10 @@ def headline_comparisons(per_scene: dict, ids: list[str], methods: list[str], le
     if 0.0 not in keys or top <= 0:
         return {}
     hi, lo = _level_key(top), _level_key(0.0)
-    learned = [m for m in methods if m.split("+")[0] == "nemo" or m.startswith("nemo:")]
+    learned = [m for m in methods if _is_nemo(m)]
     base = [m for m in ("overwrite", "maxpool") if m in methods]
-
-    def counts(lv, m):
-        return np.array([[per_scene[c]["scene"][lv][m][k] for k in ("intersection", "union")] for c in ids], np.int64)
-
-    return {f"{a}@{hi} - {b}@{lo}": bootstrap_delta(counts(hi, a), counts(lo, b), resamples, seed)
+    return {f"{a}@{hi} - {b}@{lo}": bootstrap_delta(_scene_counts(per_scene, ids, "scene", hi, a),
+                                                   _scene_counts(per_scene, ids, "scene", lo, b), resamples, seed)
             for a in learned for b in base}
 
 
@@ -727,7 +733,7 @@ def results_markdown(results: dict) -> str:
     for m, t in res["ego"].get(lv, {}).items():
         if m.startswith("nemo:"):
             continue
-        d = "" if (fa is None or t["all"] is None) else f"{t['all'] - fa + 0.0:+.1f}".replace("-0.0", "+0.0")
+        d = "" if (fa is None or t["all"] is None) else _signed(t["all"] - fa)
         L.append(f"| {method_label(m)} | ✓ | " + " | ".join(_row_cells(t)) + f" | {d} |")
     if res.get("frontend_by_range"):
         L += ["", "The single-frame row by forward distance (how far ahead of the car a cell is):", "",
@@ -780,9 +786,7 @@ def results_markdown(results: dict) -> str:
               "| Difference | Δ All | 95 % interval | share of resamples with Δ ≤ 0 |", "|---|---|---|---|"]
         for k, r in head_rows.items():
             (a, la), (b, lb) = (x.split("@") for x in k.split(" - "))
-            lo, hi = r["ci95"]
-            L.append(f"| {method_label(a)} [{la}, {la}] − {method_label(b)} [{lb}, {lb}] | {_signed(r['delta'])} | "
-                     f"[{_signed(lo)}, {_signed(hi)}] | {'–' if r['p_le_0'] is None else format(r['p_le_0'], '.2f')} |")
+            L.append(f"| {method_label(a)} [{la}, {la}] − {method_label(b)} [{lb}, {lb}] | {_interval_cells(r)} |")
     if len(lvls) > 1:
         L += ["", "Per-timestamp ego BEV All mIoU under the same noise:", "",
               "| Method | " + " | ".join(f"[{s}, {s}]" for s in lvls) + " |", "|---|" + "---|" * len(lvls)]
@@ -800,7 +804,7 @@ def results_markdown(results: dict) -> str:
     if cfg.get("registration"):
         r = cfg["registration"]
         L.append(f"- registration (+ reg rows): search ±{r['radius']:g} m across, ±{r['along']:g} m along, "
-                 f"yaw {', '.join(f'{a:+g}' for a in r['angles'])} deg; prior {r['prior']:g}, min gain {r['min_gain']:g}")
+                 f"yaw kept; prior {r['prior']:g}, cells weighted exp(-d / {r['near_length']:g} m)")
     for m, d in cfg["checkpoints"].items():
         L.append(f"- {method_label(m)}: `{d['path']}` sha256 `{d['sha256'][:16]}…`")
     if tm:
@@ -830,10 +834,15 @@ def _comparison_lines(results: dict) -> list[str]:
               "and the split's All recomputed from the summed counts.", "",
          "| Noise | Difference | Δ All | 95 % interval | share of resamples with Δ ≤ 0 |", "|---|---|---|---|---|"]
     for lv, k, r in rows:
-        lo, hi = r["ci95"]
-        L.append(f"| [{lv}, {lv}] | {_pair_label(k)} | {_signed(r['delta'])} | [{_signed(lo)}, {_signed(hi)}] | "
-                 f"{'–' if r['p_le_0'] is None else format(r['p_le_0'], '.2f')} |")
+        L.append(f"| [{lv}, {lv}] | {_pair_label(k)} | {_interval_cells(r)} |")
     return L
+
+
+def _interval_cells(r: dict) -> str:
+    """``Δ | [lo, hi] | share`` of one bootstrap row."""
+    lo, hi = r["ci95"]
+    share = "–" if r["p_le_0"] is None else format(r["p_le_0"], ".2f")
+    return f"{_signed(r['delta'])} | [{_signed(lo)}, {_signed(hi)}] | {share}"
 
 
 def _per_scene_lines(results: dict, lv: str) -> list[str]:

@@ -75,8 +75,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--figures", type=int, default=3, metavar="K", help="scenes drawn as map figures (default 3)")
     p.add_argument("--limit", type=positive_int, metavar="K", help="only the first K scenes of the split")
     p.add_argument("--register", action="store_true",
-                   help="also run every method with each frame's pose refined against the map so far "
-                        "(rows '+ reg'; bddmap.nemo.register, data_spec/benchmark.md)")
+                   help="also run every method at the poses refined by registering each frame against its "
+                        "predecessors (rows '+ reg'; bddmap.nemo.register, data_spec/benchmark.md)")
     add_quiet(p)
 
 

@@ -347,15 +347,14 @@ class StreamFuser:
         self.bev_grid = bev_grid
         self.resolution = float(resolution or bev_grid.resolution)
         self.tile = int(tile)
-        if register is not None:
-            register.check()
-            if abs(self.resolution - bev_grid.resolution) > 1e-9:
-                raise ValueError("registration needs the map at the bev grid's resolution")
         self.register = register
         self._reference = None
         if register is not None:
             from .baselines import RangeWeightedMean
 
+            register.check()
+            if abs(self.resolution - bev_grid.resolution) > 1e-9:
+                raise ValueError("registration needs the map at the bev grid's resolution")
             ref = RangeWeightedMean(bev_grid, register.reference_length, fuser.num_classes)
             self._reference = StreamFuser(ref, bev_grid, self.resolution, self.tile)
         self.reset()
@@ -375,7 +374,7 @@ class StreamFuser:
         x = torch.as_tensor(np.asarray(bev) if not torch.is_tensor(bev) else bev, dtype=torch.float32)[None]
         m = None if mask is None else torch.as_tensor(np.asarray(mask) if not torch.is_tensor(mask) else mask).bool()[None]
         p = torch.as_tensor(np.asarray(pose, dtype=float) if not torch.is_tensor(pose) else pose, dtype=torch.float64)[None]
-        if self.register is not None and self.frames > 0:
+        if self._reference is not None and self.frames > 0:
             from .register import refine_pose
 
             q, self.registration = refine_pose(self._reference.read, x[0], None if m is None else m[0],

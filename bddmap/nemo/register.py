@@ -216,17 +216,16 @@ def refine_trajectory(probs, masks, poses, bev: BevGrid, reg: Registration = Reg
     frames = [torch.as_tensor(np.asarray(probs[t]), dtype=torch.float32) for t in range(n)]
     fmask = [None if masks is None else torch.as_tensor(np.asarray(masks[t])).bool() for t in range(n)]
     D = np.zeros((n, 2))  # corrections so far; each iteration registers the pairs at poses + D
-    used = 0
     for _ in range(int(iterations)):
         cur = poses.copy()
         cur[:, :2] += D
         A = np.eye(2 * n) / sigma**2
         b = np.zeros(2 * n)
         used = 0
-        for t in range(1, n):
-            for s_ in range(max(0, t - neighbours), t):
-                ref.reset()
-                ref.step(frames[s_], cur[s_], fmask[s_])
+        for s_ in range(n - 1):  # frame s_ alone as the reference of its successors
+            ref.reset()
+            ref.step(frames[s_], cur[s_], fmask[s_])
+            for t in range(s_ + 1, min(n, s_ + 1 + int(neighbours))):
                 q, info = refine_pose(ref.read, frames[t], fmask[t], cur[t], bev, pair)
                 if "curvature" not in info:  # few elements or little overlap: no measurement
                     continue
