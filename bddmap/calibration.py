@@ -46,8 +46,17 @@ recorded here, the output in ``data_spec/schemas/calibration.schema.json``):
    **Combine**: the median over key frames, after rejecting key frames farther than
    ``mad_k`` robust standard deviations (1.4826 MAD, at least ``mad_floor_deg``)
    from it in yaw or pitch; spread = 1.4826 MAD of the inliers.
-7. **Camera height**: the BEV lane width at height 1 under the combined yaw/pitch
-   (median over inliers) against the lane-width prior (default 3.6 m), or given.
+7. **Camera height**, in this order: given (``--height``); else *from motion*
+   (:mod:`bddmap.motion_height`): the decoded candidates come in runs a few frames
+   apart, and between two of them the road's edges across the track (dash ends,
+   stop lines, crossing stripes) move in the BEV at height 1 by the distance driven
+   (the trajectory's speed) over the height, so the shift that matches them gives the
+   height, used when enough pairs agree in every part of the clip
+   (``MotionHeight.ok``, recorded in ``method.motion_height``; not with a lanes
+   file, where nothing is decoded, nor without a trajectory); else the BEV lane
+   width at height 1 under the combined yaw/pitch (median over inliers) against the
+   lane-width prior (default 3.6 m).  Lanes vary (3.0-3.7 m in the US), so the prior
+   alone is off by several percent, and every map with it.
 8. **Reject** (``RejectedClip``, reasons in ``data_spec/rejections.md``):
    ``no_key_frames``, ``calibration_disagreement``, ``implausible_extrinsic``.
 
@@ -74,6 +83,7 @@ import numpy as np
 from .errors import InputError, RejectedClip
 from .geometry import camera_from_ego, image_from_camera, image_from_ego_ground
 from .lanes import DetectorConfig, FrameLanes, LaneDetector, default_focal, ego_pair, fit_image_line
+from .motion_height import MotionHeightConfig, height_from_motion
 
 __all__ = [
     "REASONS",
@@ -106,6 +116,7 @@ class CalibrationConfig:
     focal: float | None = None  # focal length (px); None: 700 * width / 1280
     lane_width: float = 3.6  # lane-width prior (m) that fixes the camera height
     height: float | None = None  # camera height (m) given by the user (then lane_width is not used)
+    motion: MotionHeightConfig = field(default_factory=MotionHeightConfig)  # camera height from motion (step 7)
     # candidates
     min_speed_mps: float = 3.0  # the car moves (trajectory speed)
     max_yaw_rate_deg_s: float = 2.5  # ... on a straight path: |net heading change| / time over the window
@@ -406,6 +417,7 @@ class _FrameSampler:
         self.frame_of_pts = {int(p): i for i, p in enumerate(self.pts)}
         self.keyframes = np.flatnonzero(self.is_key)
         self.decoded = 0  # frames decoded so far (the cost)
+        self.allowance = 0  # ... of which this many were granted on top of the budgets, for partner frames
         st.codec_context.skip_frame = "BIDIR"
 
     def __len__(self) -> int:
@@ -426,12 +438,17 @@ class _FrameSampler:
                 out.append((k, end))
         return out
 
-    def read_chunk(self, start: int, stop: int, good: np.ndarray, step: int, max_frames: int, max_decoded: int):
-        """Yield (index, grey frame) of good frames at least ``step`` apart in [start, stop).
+    def read_chunk(self, start: int, stop: int, good: np.ndarray, step: int, max_frames: int, max_decoded: int,
+                   partner=None):
+        """Yield (index, grey frame, extra) of good frames at least ``step`` apart in [start, stop).
 
         Seeks to the key frame at ``start`` and decodes forward with B-frames skipped
         (``skip_frame = BIDIR``: nothing references them), so only I- and P-frames cost
         anything; stops after ``max_frames`` frames yielded or ``max_decoded`` decoded.
+        ``partner(i)``: the index of a frame wanted beside the first frame ``i`` yielded
+        (for the height from motion), or None; the first decoded frame at or after it
+        is yielded too, with ``extra`` True unless it is one of the frames above (extra
+        frames do not count in ``max_frames``, and ``max_decoded`` grows by ``j - i``).
         """
         import av
 
@@ -439,6 +456,7 @@ class _FrameSampler:
 
         yielded = decoded = 0
         last = -(10**9)
+        want = None
         try:
             self._c.seek(int(self.pts[start]), stream=self._st, backward=True, any_frame=False)
             for fr in self._c.decode(self._st):
@@ -448,11 +466,23 @@ class _FrameSampler:
                 if i is not None:
                     if i >= stop:
                         break
-                    if i >= start and good[i] and i - last >= step:
+                    if want is not None and i >= want:
+                        want = None
+                        if i - last < step or yielded >= max_frames or not good[i]:
+                            yield i, rotate_frame(_luma(fr), self.rotation), True
+                            if yielded >= max_frames:
+                                break
+                            continue
+                    if yielded < max_frames and i >= start and good[i] and i - last >= step:
+                        if yielded == 0 and partner is not None:
+                            want = partner(i)
+                            if want is not None:  # its decodes on top of the share
+                                max_decoded += want - i
+                                self.allowance += want - i
                         last = i
                         yielded += 1
-                        yield i, rotate_frame(_luma(fr), self.rotation)
-                if yielded >= max_frames or decoded >= max_decoded:
+                        yield i, rotate_frame(_luma(fr), self.rotation), False
+                if (yielded >= max_frames and want is None) or decoded >= max_decoded:
                     break
         except av.FFmpegError as e:
             raise InputError(f"a frame after {start} does not decode: {e}", self.path) from None
@@ -780,6 +810,24 @@ def _heading_correction(estimates, trajectory, fps: float, cfg: CalibrationConfi
     return out
 
 
+def _motion_partner(trajectory, fps: float, cfg: CalibrationConfig):
+    """``partner(i)``: the frame after ``i`` the car reaches ``motion.target_distance_m``
+    later (the trajectory's speed), within ``motion.min_gap``..``max_gap`` frames; None
+    without a trajectory, when the motion height is off, or while the car is slow."""
+    m = cfg.motion
+    if trajectory is None or not m.enabled:
+        return None
+    speed = np.asarray(trajectory.speed, float)
+
+    def partner(i: int):
+        v = float(speed[min(i, len(speed) - 1)]) if len(speed) else 0.0
+        if v * m.max_gap / fps < m.min_distance_m:
+            return None
+        return i + int(min(m.max_gap, max(m.min_gap, round(m.target_distance_m * fps / v))))
+
+    return partner
+
+
 def _robust_sigma(x: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(x - np.median(x)))) if len(x) else 0.0
 
@@ -828,6 +876,7 @@ def calibrate(
     good = candidate_mask(trajectory, cfg, max(n_frames, 1))
     counts["good_trajectory_frames"] = int(good.sum())
     hood_v = None
+    frames = []  # (index, grey frame) decoded by the built-in detector
     pairs = []  # (index, left line, right line, confidence, lateral offset, width ratio)
     decoded = 0
     examined = 0
@@ -872,33 +921,41 @@ def calibrate(
             budget = max(2 * len(chunks), int(cfg.decode_budget * n))  # frames to decode in all
             out_frac = 0.3  # decoded / spanned frames (B-frames skipped); measured as we go
             spanned = 0
-            frames = []  # (index, grey frame): decoded first, detected after the hood is known
+            extra = set()  # frames decoded only for the height from motion (no lane detection)
+            partner = _motion_partner(trajectory, fps, cfg) if cfg.height is None else None
+            runs = 0
             with progress(total=len(chunks), desc="calibration", quiet=quiet, unit="chunk") as bar:
                 for left, ci in zip(range(len(order), 0, -1), order):
                     start, stop = chunks[ci]
-                    share = max(2, (budget - sampler.decoded) // left)
+                    share = max(2, (budget - sampler.decoded + sampler.allowance) // left)
                     first_good = start + int(np.argmax(good[start:stop]))
                     bar.update(1)
                     if (first_good - start) * out_frac > share:  # its good frames are out of reach
                         continue
                     last_i = start
-                    for i, img in sampler.read_chunk(start, stop, good, cfg.candidate_step, per_frames, share):
+                    with_partner = partner if runs < cfg.motion.runs else None
+                    runs += with_partner is not None
+                    for i, img, is_extra in sampler.read_chunk(start, stop, good, cfg.candidate_step, per_frames, share,
+                                                               partner=with_partner):
                         last_i = i
                         frames.append((i, img.copy()))
+                        if is_extra:
+                            extra.add(i)
                     spanned += max(1, last_i - start + 1)
                     out_frac = min(1.0, max(0.05, sampler.decoded / max(spanned, 1)))
-                    if len(frames) >= cfg.max_candidates or sampler.decoded >= budget:
+                    if len(frames) - len(extra) >= cfg.max_candidates or sampler.decoded - sampler.allowance >= budget:
                         break
             td = time.perf_counter()
             frames.sort(key=lambda x: x[0])
             if frames:
-                pick = np.unique(np.linspace(0, len(frames) - 1, min(12, len(frames))).astype(int))
-                hood_v = estimate_hood([frames[k][1] for k in pick])
+                cands = [fr for fr in frames if fr[0] not in extra]
+                pick = np.unique(np.linspace(0, len(cands) - 1, min(12, len(cands))).astype(int))
+                hood_v = estimate_hood([cands[k][1] for k in pick])
                 # the first frames (spread over the clip) fix the horizon, the rest use it
-                first = [frames[k] for k in _spread_order(len(frames))[:6]]
+                first = [cands[k] for k in _spread_order(len(cands))[:6]]
                 detector = _first_detector(first, (W, H), f, cfg, hood_v, consider)
                 done = {i for i, _ in first}
-                for i, img in frames:
+                for i, img in cands:
                     if i not in done:
                         consider(detector.detect(img, i))
             t_detect += time.perf_counter() - td
@@ -986,6 +1043,14 @@ def calibrate(
     else:
         cam_h = cfg.lane_width / w1 if w1 > 0 else float("nan")
         lane_width = cfg.lane_width
+        if cfg.motion.enabled and frames and trajectory is not None and math.isfinite(cam_h):
+            tm = time.perf_counter()
+            mh = height_from_motion(frames, K, yaw, pitch, trajectory, cam_h, hood_v, cfg.motion)
+            method["motion_height"] = {**mh.to_json(), "seconds": round(time.perf_counter() - tm, 4)}
+            if mh.ok:
+                cam_h = float(mh.height)
+                lane_width = cam_h * w1
+                method["height_source"] = "motion"
     spread["height_rel"] = round(_robust_sigma(widths) / w1, 5) if w1 > 0 else None
     par = np.array([abs(k.residuals["parallel_deg"]) for k in final if k.inlier])
     axs = np.array([abs(k.residuals["axis_deg"]) for k in final if k.inlier])

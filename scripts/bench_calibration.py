@@ -9,14 +9,17 @@ key frames, and the calibration time against the time to decode the whole clip
 (``bddmap.video.VideoReader``, every frame, as the pixel-map stage does; both
 the best of ``--repeat`` runs, in the same process, imports warmed up).
 
-The synthetic lane widths are drawn in 3.0-3.7 m while the height comes from a
-3.6 m prior, so the height error is shown twice: with the 3.6 m prior as is
-(``h err``), and as it would be for a true lane width of 3.6 m (``h err@3.6``:
-the estimate scaled by true width / 3.6, exactly what calibrating with the true
-width as the prior gives, since h = prior / BEV width at height 1).
+The camera height comes from motion where the clip allows it (``src`` m), else
+from the 3.6 m lane-width prior (``src`` w).  The synthetic lane widths are drawn
+in 3.0-3.7 m, so the height error is shown three times: of the stage's height
+(``err%``), of the lane-width prior's height as is (``prior%``), and of it as it
+would be for a true lane width of 3.6 m (``@3.6``: the prior's estimate scaled by
+true width / 3.6, exactly what calibrating with the true width as the prior gives,
+since h = prior / BEV width at height 1).
 
 Targets: yaw and pitch median |error| <= 0.3 deg, 90th percentile <= 0.6 deg;
-height error <= 5 % (at a true 3.6 m lane); calibration <= 20 % of decode time.
+height error <= 5 % (at a true 3.6 m lane, and of every height from motion);
+calibration <= 20 % of decode time.
 
     .venv/bin/python scripts/bench_calibration.py --n 12 --size 640x360 --duration 20
 """
@@ -150,11 +153,16 @@ def main(argv=None) -> int:
             if rej is not None:
                 row.update(status=f"rejected ({rej.reason})", message=rej.message)
             else:
-                h_scaled = cal.camera_height * row["lane_width_true"] / 3.6
+                # the lane-width prior's height: prior / BEV lane width at height 1
+                h_prior = 3.6 * cal.camera_height / cal.residuals["lane_width_m"]
+                h_scaled = h_prior * row["lane_width_true"] / 3.6
+                mh = cal.method.get("motion_height") or {}
                 row.update(
                     status="ok", yaw_est=cal.yaw_deg, pitch_est=cal.pitch_deg, h_est=cal.camera_height,
                     yaw_err=cal.yaw_deg - row["yaw_true"], pitch_err=cal.pitch_deg - row["pitch_true"],
+                    h_source=cal.method["height_source"], motion_why=mh.get("why"), motion_s=mh.get("seconds"),
                     h_err_pct=100.0 * (cal.camera_height / row["h_true"] - 1.0),
+                    h_prior_err_pct=100.0 * (h_prior / row["h_true"] - 1.0),
                     h_err36_pct=100.0 * (h_scaled / row["h_true"] - 1.0),
                     key_frames=cal.spread["n_key_frames"], inliers=cal.spread["n_inliers"],
                     spread_yaw=cal.spread["yaw_deg"], spread_pitch=cal.spread["pitch_deg"],
@@ -174,7 +182,7 @@ def main(argv=None) -> int:
 
 
 HEADER = (f"{'seed':>4} {'scenario':<12} {'yaw true':>8} {'est':>7} {'err':>6} | {'pitch true':>10} {'est':>6} {'err':>6} | "
-          f"{'h true':>6} {'est':>5} {'err%':>6} {'err%@3.6':>8} | {'kf':>5} {'spread':>11} | {'cal s':>6} {'dec s':>6} {'ratio':>5} {'cpu':>5}")
+          f"{'h true':>6} {'est':>5} {'src':>3} {'err%':>6} {'prior%':>6} {'@3.6':>5} | {'kf':>5} {'spread':>11} | {'cal s':>6} {'dec s':>6} {'ratio':>5} {'cpu':>5}")
 
 
 def print_row(r: dict, header: bool = False) -> None:
@@ -183,12 +191,12 @@ def print_row(r: dict, header: bool = False) -> None:
         print("-" * len(HEADER))
     if r.get("status") != "ok":
         print(f"{r['seed']:>4} {r['scenario']:<12} {r['yaw_true']:>8.2f} {'-':>7} {'-':>6} | {r['pitch_true']:>10.2f} {'-':>6} {'-':>6} | "
-              f"{r['h_true']:>6.2f} {'-':>5} {'-':>6} {'-':>8} | {r.get('status')}"
+              f"{r['h_true']:>6.2f} {'-':>5} {'-':>3} {'-':>6} {'-':>6} {'-':>5} | {r.get('status')}"
               + (f"  cal {r['t_cal']:.3f} s / dec {r['t_dec']:.3f} s" if "t_cal" in r else ""))
         return
     print(f"{r['seed']:>4} {r['scenario']:<12} {r['yaw_true']:>8.2f} {r['yaw_est']:>7.2f} {r['yaw_err']:>+6.2f} | "
           f"{r['pitch_true']:>10.2f} {r['pitch_est']:>6.2f} {r['pitch_err']:>+6.2f} | {r['h_true']:>6.2f} {r['h_est']:>5.2f} "
-          f"{r['h_err_pct']:>+6.1f} {r['h_err36_pct']:>+8.1f} | {r['inliers']:>2}/{r['key_frames']:<2} "
+          f"{r['h_source'][0]:>3} {r['h_err_pct']:>+6.1f} {r['h_prior_err_pct']:>+6.1f} {r['h_err36_pct']:>+5.1f} | {r['inliers']:>2}/{r['key_frames']:<2} "
           f"{r['spread_yaw']:>5.2f}/{r['spread_pitch']:<5.2f} | {r['t_cal']:>6.3f} {r['t_dec']:>6.3f} {r['ratio']:>5.2f} {r['cpu_ratio']:>5.2f}", flush=True)
 
 
@@ -202,8 +210,17 @@ def summarise(rows: list[dict]) -> dict:
         return {"median": round(float(np.median(a)), 4), "p90": round(float(np.percentile(a, 90)), 4), "max": round(float(a.max()), 4)}
     out["yaw_abs_err_deg"] = stats("yaw_err")
     out["pitch_abs_err_deg"] = stats("pitch_err")
-    out["height_abs_err_pct_prior_3.6"] = stats("h_err_pct")
+    out["height_abs_err_pct"] = stats("h_err_pct")
+    motion = [r for r in ok if r["h_source"] == "motion"]
+    out["height_from_motion"] = f"{len(motion)} of {len(ok)}"
+    if motion:
+        a = np.abs([r["h_err_pct"] for r in motion])
+        out["height_abs_err_pct_motion"] = {"median": round(float(np.median(a)), 4), "p90": round(float(np.percentile(a, 90)), 4), "max": round(float(a.max()), 4)}
+    out["height_abs_err_pct_prior_3.6"] = stats("h_prior_err_pct")
     out["height_abs_err_pct_true_width_3.6"] = stats("h_err36_pct")
+    secs = [r["motion_s"] for r in ok if r.get("motion_s") is not None]
+    if secs:
+        out["motion_height_s"] = {"median": round(float(np.median(secs)), 4), "max": round(float(np.max(secs)), 4)}
     ratios = np.array([r["ratio"] for r in rows if "ratio" in r])
     out["time_ratio"] = {"median": round(float(np.median(ratios)), 4), "max": round(float(ratios.max()), 4)}
     cpu = np.array([r["cpu_ratio"] for r in rows if "cpu_ratio" in r])
@@ -212,7 +229,8 @@ def summarise(rows: list[dict]) -> dict:
     out["pass"] = {
         "yaw": out["yaw_abs_err_deg"]["median"] <= TARGETS["median_deg"] and out["yaw_abs_err_deg"]["p90"] <= TARGETS["p90_deg"],
         "pitch": out["pitch_abs_err_deg"]["median"] <= TARGETS["median_deg"] and out["pitch_abs_err_deg"]["p90"] <= TARGETS["p90_deg"],
-        "height": out["height_abs_err_pct_true_width_3.6"]["max"] <= TARGETS["height_pct"],
+        "height": out["height_abs_err_pct_true_width_3.6"]["max"] <= TARGETS["height_pct"]
+        and out.get("height_abs_err_pct_motion", {"max": 0.0})["max"] <= TARGETS["height_pct"],
         "time": out["time_ratio"]["max"] <= TARGETS["time_ratio"],
     }
     return out
@@ -223,9 +241,15 @@ def print_summary(s: dict) -> None:
     print(f"clips {s['clips']}, calibrated {s['calibrated']}" + (f", not calibrated: {'; '.join(s['rejected'])}" if s["rejected"] else ""))
     if "yaw_abs_err_deg" not in s:
         return
+    print(f"{'height from motion':<32} {s['height_from_motion']} clips"
+          + (f" (median {s['motion_height_s']['median']:.3f} s, max {s['motion_height_s']['max']:.3f} s)" if "motion_height_s" in s else ""))
     for name, key, unit in (("yaw |err|", "yaw_abs_err_deg", "deg"), ("pitch |err|", "pitch_abs_err_deg", "deg"),
+                            ("height |err| (the stage's)", "height_abs_err_pct", "%"),
+                            ("height |err| (those from motion)", "height_abs_err_pct_motion", "%"),
                             ("height |err| (3.6 m prior)", "height_abs_err_pct_prior_3.6", "%"),
                             ("height |err| (true width 3.6 m)", "height_abs_err_pct_true_width_3.6", "%")):
+        if key not in s:
+            continue
         v = s[key]
         print(f"{name:<32} median {v['median']:.3f} {unit}, p90 {v['p90']:.3f} {unit}, max {v['max']:.3f} {unit}")
     t = s["time_ratio"]

@@ -284,7 +284,7 @@ def test_key_frame_reader_counts_frames_like_the_video_reader(synth_clip):
     clip = synth_clip(seed=1, duration=12.0, width=320, height=180, scenario="straight")
     s = _FrameSampler(clip.video)
     good = np.ones(len(s), bool)
-    got = {i: img.astype(float) for a, b in s.chunk_starts(good) for i, img in s.read_chunk(a, b, good, 4, 3, 12)}
+    got = {i: img.astype(float) for a, b in s.chunk_starts(good) for i, img, _ in s.read_chunk(a, b, good, 4, 3, 12)}
     s.close()
     assert len(got) >= 4 and s.decoded <= 3 * 12
     with VideoReader(clip.video) as r:

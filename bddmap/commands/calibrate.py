@@ -8,6 +8,7 @@ from pathlib import Path
 from ..calibration import CalibrationConfig, run_stage
 from ..errors import RejectedClip
 from ..ingest import ingest
+from ..motion_height import MotionHeightConfig
 from ..trajectory import run_stage as run_trajectory
 from .common import add_force, add_quiet, positive_float
 
@@ -22,6 +23,8 @@ def add_arguments(p) -> None:
     p.add_argument("--lane-width", type=positive_float, default=3.6, metavar="M",
                    help="width of the ego lane that fixes the camera height (default 3.6 m)")
     p.add_argument("--height", type=positive_float, metavar="M", help="camera height above the ground, if known (overrides --lane-width)")
+    p.add_argument("--no-motion-height", action="store_true",
+                   help="take the height from the lane-width prior only, not from the road's motion against the GPS speed")
     p.add_argument("--lanes", type=Path, metavar="FILE",
                    help="lane lines per frame from another detector (data_spec/lanes.md) instead of the built-in one")
     add_force(p)
@@ -29,7 +32,8 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    config = CalibrationConfig(focal=args.focal, lane_width=args.lane_width, height=args.height).check()
+    config = CalibrationConfig(focal=args.focal, lane_width=args.lane_width, height=args.height,
+                               motion=MotionHeightConfig(enabled=not args.no_motion_height)).check()
     ing = ingest(args.video, info=args.info, clip_dir=args.out, force=args.force, quiet=args.quiet)
     try:
         run_trajectory(ing.clip, force=args.force)
@@ -41,7 +45,7 @@ def run(args) -> int:
     state = "up to date" if res.skipped else "calibration written"
     print(
         f"{res.clip.path('calibration')}: {state}: yaw {c.yaw_deg:+.2f} deg, pitch {c.pitch_deg:+.2f} deg, "
-        f"height {c.camera_height:.2f} m, {c.spread.get('n_inliers')} of {c.spread.get('n_key_frames')} key frames agree, "
+        f"height {c.camera_height:.2f} m ({c.method.get('height_source')}), {c.spread.get('n_inliers')} of {c.spread.get('n_key_frames')} key frames agree, "
         f"spread yaw {c.spread.get('yaw_deg', 0):.2f} / pitch {c.spread.get('pitch_deg', 0):.2f} deg"
     )
     return 0
