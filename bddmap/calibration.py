@@ -417,7 +417,7 @@ class _FrameSampler:
         self.frame_of_pts = {int(p): i for i, p in enumerate(self.pts)}
         self.keyframes = np.flatnonzero(self.is_key)
         self.decoded = 0  # frames decoded so far (the cost)
-        self.allowance = 0  # ... of which this many were granted on top of the budgets, for partner frames
+        self.allowance = 0  # ... of which this many beyond the budgets, to reach partner frames
         st.codec_context.skip_frame = "BIDIR"
 
     def __len__(self) -> int:
@@ -448,13 +448,14 @@ class _FrameSampler:
         ``partner(i)``: the index of a frame wanted beside the first frame ``i`` yielded
         (for the height from motion), or None; the first decoded frame at or after it
         is yielded too, with ``extra`` True unless it is one of the frames above (extra
-        frames do not count in ``max_frames``, and ``max_decoded`` grows by ``j - i``).
+        frames do not count in ``max_frames``; up to ``j - i`` more frames may be decoded
+        to reach it, counted in ``allowance``).
         """
         import av
 
         from .video import rotate_frame
 
-        yielded = decoded = 0
+        yielded = decoded = bonus = 0
         last = -(10**9)
         want = None
         try:
@@ -468,21 +469,22 @@ class _FrameSampler:
                         break
                     if want is not None and i >= want:
                         want = None
+                        self.allowance += max(0, decoded - max_decoded)  # decoded beyond the share for it
                         if i - last < step or yielded >= max_frames or not good[i]:
                             yield i, rotate_frame(_luma(fr), self.rotation), True
-                            if yielded >= max_frames:
+                            if yielded >= max_frames or decoded >= max_decoded:
                                 break
                             continue
                     if yielded < max_frames and i >= start and good[i] and i - last >= step:
                         if yielded == 0 and partner is not None:
                             want = partner(i)
-                            if want is not None:  # its decodes on top of the share
-                                max_decoded += want - i
-                                self.allowance += want - i
+                            bonus = 0 if want is None else want - i  # decodes on top of the share, for it alone
                         last = i
                         yielded += 1
                         yield i, rotate_frame(_luma(fr), self.rotation), False
-                if (yielded >= max_frames and want is None) or decoded >= max_decoded:
+                if want is None and (yielded >= max_frames or decoded >= max_decoded):
+                    break
+                if want is not None and decoded >= max_decoded + bonus:
                     break
         except av.FFmpegError as e:
             raise InputError(f"a frame after {start} does not decode: {e}", self.path) from None

@@ -59,6 +59,7 @@ class MotionHeightConfig:
     max_distance_m: float = 6.0  # ... and at most this (half the 12 m period of US dashed lines)
     target_distance_m: float = 2.0  # each frame is paired with the later frames whose distance is nearest this ...
     partners: int = 1  # ... this many
+    max_pairs: int = 8  # at most this many pairs, evenly spread over the clip (the cost)
     runs: int = 6  # the calibration decodes, in this many groups of pictures, a frame that far after the first candidate
     x_near: float = 1.5  # BEV region (height units) ahead of the camera: at least this far ...
     max_cell_stretch: float = 10.0  # ... and only as far as one image row spans at most this many cells
@@ -67,7 +68,7 @@ class MotionHeightConfig:
     cell_y: float = 0.1  # ... across it
     half_width: float = 2.0  # BEV half width (height units)
     min_background_frames: int = 8  # with this many frames, their mean gradient (what does not move) is removed
-    lateral_cells: int = 2  # lateral offsets searched (+-, cells of cell_y)
+    lateral_cells: int = 1  # lateral offsets searched (+-, cells of cell_y)
     search: float = 0.35  # heights within (1 -+ search) x the prior are searched
     step: float = 0.004  # relative step of the height grid
     min_pairs: int = 6  # at least this many pairs
@@ -137,11 +138,13 @@ class _Spectra:
         T = np.zeros_like(g)
         n_t = template.shape[1]
         T[:, :n_t] = g[:, :n_t] * template
+        ny, nx = g.shape
         F = np.fft.rfft(np.stack([g, T]), L, axis=2)
-        pad = ((lat, lat), (0, 0))
-        self.A, self.T = np.pad(F[0], pad), np.conj(F[1])
-        E = np.concatenate([np.zeros((g.shape[0], 1)), np.cumsum(g.astype(np.float64) ** 2, axis=1)], axis=1)
-        self.E = np.pad(E, pad)
+        self.A = np.zeros((ny + 2 * lat, F.shape[2]), F.dtype)
+        self.A[lat: lat + ny] = F[0]
+        self.T = np.conj(F[1])
+        self.E = np.zeros((ny + 2 * lat, nx + 1))
+        np.cumsum(g.astype(np.float64) ** 2, axis=1, out=self.E[lat: lat + ny, 1:])
         self.tn = float(np.sqrt((T.astype(np.float64) ** 2).sum()))
 
 
@@ -266,6 +269,8 @@ def _pairs(idx, s_cum, heights, n_t: int, n_x: int, cfg: MotionHeightConfig):
                 cands.append((abs(D - cfg.target_distance_m), (a, b, D, lo, hi, s_h)))
         cands.sort(key=lambda c: c[0])
         out += [c[1] for c in cands[: cfg.partners]]
+    if len(out) > cfg.max_pairs:  # evenly spread over the clip
+        out = [out[k] for k in np.unique(np.linspace(0, len(out) - 1, cfg.max_pairs).round().astype(int))]
     return out
 
 

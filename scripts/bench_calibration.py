@@ -22,6 +22,7 @@ height error <= 5 % (at a true 3.6 m lane, and of every height from motion);
 calibration <= 20 % of decode time.
 
     .venv/bin/python scripts/bench_calibration.py --n 12 --size 640x360 --duration 20
+    .venv/bin/python scripts/bench_calibration.py --dataset runs/synth/dataset   # a built dataset's clips
 """
 
 from __future__ import annotations
@@ -94,7 +95,13 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3, help="timing runs per clip; the best counts (default 2)")
     ap.add_argument("--cache", type=Path, help="folder that keeps the generated clips between runs (default: a temp folder)")
     ap.add_argument("--json", type=Path, help="also write the results here")
+    ap.add_argument("--dataset", type=Path, metavar="DIR",
+                    help="instead: the calibrations a built dataset holds (DIR/clips/<id>/calibration.json) against the "
+                         "synthetic truth of its clips (--truth; default DIR/../source/truth, as scripts/make_synth_dataset.py lays out)")
+    ap.add_argument("--truth", type=Path, metavar="DIR", help="with --dataset: folder of <clip id>/camera.json")
     args = ap.parse_args(argv)
+    if args.dataset is not None:
+        return dataset_errors(args.dataset, args.truth or args.dataset.resolve().parent / "source" / "truth")
 
     tmp = None
     cache = args.cache
@@ -178,6 +185,39 @@ def main(argv=None) -> int:
     print_summary(summary)
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "summary": summary, "size": list(args.size), "duration": args.duration}, indent=1))
+    return 0
+
+
+def dataset_errors(dataset: Path, truth: Path) -> int:
+    """Print the camera errors of a built dataset's accepted clips, by height source."""
+    rows = []
+    for cal_path in sorted((dataset / "clips").glob("*/calibration.json")):
+        cam_path = truth / cal_path.parent.name / "camera.json"
+        if not cam_path.is_file():
+            continue
+        cal, cam = json.loads(cal_path.read_text()), json.loads(cam_path.read_text())
+        rows.append({"source": cal["method"]["height_source"],
+                     "h": 100.0 * abs(cal["camera_height"] / cam["camera_height"] - 1.0),
+                     # the lane-width prior's height: prior / BEV lane width at height 1
+                     "h_prior": (100.0 * abs(cal["method"]["lane_width"] * cal["camera_height"] / cal["residuals"]["lane_width_m"]
+                                         / cam["camera_height"] - 1.0) if cal["method"].get("lane_width") else None),
+                     "yaw": abs(cal["yaw_deg"] - cam["yaw_deg"]), "pitch": abs(cal["pitch_deg"] - cam["pitch_deg"])})
+    if not rows:
+        print(f"{dataset}: no calibrated clip with a truth in {truth}", file=sys.stderr)
+        return 1
+    def line(name, vals, unit):
+        a = np.asarray(vals)
+        return f"{name:<38} median {np.median(a):.3f} {unit}, p90 {np.percentile(a, 90):.3f} {unit}, max {a.max():.3f} {unit}"
+    print(f"{dataset}: {len(rows)} calibrated clips, camera height from: "
+          + ", ".join(f"{src} {sum(r['source'] == src for r in rows)}" for src in sorted({r["source"] for r in rows})))
+    print(line("yaw |err|", [r["yaw"] for r in rows], "deg"))
+    print(line("pitch |err|", [r["pitch"] for r in rows], "deg"))
+    print(line("height |err|, all clips", [r["h"] for r in rows], "%"))
+    for src in sorted({r["source"] for r in rows}):
+        print(line(f"height |err|, from {src}", [r["h"] for r in rows if r["source"] == src], "%"))
+    prior = [r["h_prior"] for r in rows if r["h_prior"] is not None]
+    if prior:
+        print(line("height |err|, lane-width prior alone", prior, "%"))
     return 0
 
 
