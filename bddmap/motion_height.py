@@ -237,11 +237,11 @@ def height_from_motion(frames, K, yaw: float, pitch: float, trajectory, h_prior:
     spread = float(np.max(np.abs(np.asarray(jack) - math.log(h)))) if len(jack) >= 2 else None
     if n_pairs < cfg.min_pairs:
         return MotionHeight(h, False, n_pairs, n_clear, spread, peak, f"only {n_pairs} frame pairs")
-    if peak < cfg.min_peak:
-        return MotionHeight(h, False, n_pairs, n_clear, spread, peak, "no clear match (few edges across the road)")
     still = float(np.mean(stills))
-    if still >= 2.0 * peak:
+    if still >= max(2.0 * peak, cfg.min_peak):
         return MotionHeight(h, False, n_pairs, n_clear, spread, peak, "the picture matches far better unmoved (static content)", still)
+    if peak < cfg.min_peak:
+        return MotionHeight(h, False, n_pairs, n_clear, spread, peak, "no clear match (few edges across the road)", still)
     if spread is None or spread > cfg.max_spread:
         return MotionHeight(h, False, n_pairs, n_clear, spread, peak, "parts of the clip disagree", still)
     return MotionHeight(h, True, n_pairs, n_clear, spread, peak, "ok", still)

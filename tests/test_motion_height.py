@@ -48,7 +48,7 @@ def test_the_height_is_found_from_a_wrong_prior(road, prior):
     mh = height_from_motion(fr, K, YAW, PITCH, trajectory(400), prior)
     assert mh.ok, mh
     assert mh.height == pytest.approx(HEIGHT, rel=0.015)
-    assert mh.pairs >= 12 and mh.spread < 0.02 and mh.why == "ok"
+    assert mh.pairs == MotionHeightConfig().max_pairs and mh.spread < 0.02 and mh.why == "ok"
 
 
 def test_the_height_scales_with_the_speed(road):
