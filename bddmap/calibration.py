@@ -467,24 +467,24 @@ class _FrameSampler:
                 if i is not None:
                     if i >= stop:
                         break
+                    is_extra = False
                     if want is not None and i >= want:
                         want = None
                         self.allowance += max(0, decoded - max_decoded)  # decoded beyond the share for it
-                        if i - last < step or yielded >= max_frames or not good[i]:
+                        is_extra = i - last < step or yielded >= max_frames or not good[i]
+                        if is_extra:
                             yield i, rotate_frame(_luma(fr), self.rotation), True
-                            if yielded >= max_frames or decoded >= max_decoded:
-                                break
-                            continue
-                    if yielded < max_frames and i >= start and good[i] and i - last >= step:
+                    if not is_extra and yielded < max_frames and i >= start and good[i] and i - last >= step:
                         if yielded == 0 and partner is not None:
                             want = partner(i)
                             bonus = 0 if want is None else want - i  # decodes on top of the share, for it alone
                         last = i
                         yielded += 1
                         yield i, rotate_frame(_luma(fr), self.rotation), False
-                if want is None and (yielded >= max_frames or decoded >= max_decoded):
-                    break
-                if want is not None and decoded >= max_decoded + bonus:
+                if want is not None:  # still on the way to the partner frame
+                    if decoded >= max_decoded + bonus:
+                        break
+                elif yielded >= max_frames or decoded >= max_decoded:
                     break
         except av.FFmpegError as e:
             raise InputError(f"a frame after {start} does not decode: {e}", self.path) from None

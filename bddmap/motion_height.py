@@ -178,6 +178,8 @@ def height_from_motion(frames, K, yaw: float, pitch: float, trajectory, h_prior:
     ``bddmap.trajectory.Trajectory`` (its ``speed`` per frame); ``h_prior`` the
     height the search is centred on (the lane-width estimate).
     """
+    import cv2
+
     cfg = config
     frames = sorted(frames, key=lambda x: x[0])
     if not frames or trajectory is None or not (h_prior and h_prior > 0):
@@ -195,7 +197,7 @@ def height_from_motion(frames, K, yaw: float, pitch: float, trajectory, h_prior:
     vt = valid.T[:, :n_t]
     x0 = np.where(vt.any(1), np.argmax(vt, axis=1), n_t)
     template = (np.arange(n_t)[None] >= x0[:, None]).astype(np.float32)
-    L = _fast_len(n_x)
+    L = cv2.getOptimalDFTSize(n_x)  # 2^a 3^b 5^c >= n_x: a fast FFT length
     heights = h_prior * np.exp(np.arange(math.log(1 - cfg.search), math.log(1 + cfg.search), cfg.step))
     curves, times, stills = [], [], []
     n_clear = 0
@@ -230,21 +232,25 @@ def height_from_motion(frames, K, yaw: float, pitch: float, trajectory, h_prior:
     # leave one part of the clip out at a time (its pairs share the speed error of those seconds)
     groups = _time_groups(np.asarray(times), cfg.max_gap, cfg.jackknife_groups)
     jack = []
-    for g in np.unique(groups):
-        rest = C[groups != g].sum(0)
+    for part in np.unique(groups):
+        rest = C[groups != part].sum(0)
         kg = int(np.argmax(rest))
         jack.append(_parabola_peak(logh, rest, kg) if 0 < kg < len(heights) - 1 else logh[kg])
     spread = float(np.max(np.abs(np.asarray(jack) - math.log(h)))) if len(jack) >= 2 else None
-    if n_pairs < cfg.min_pairs:
-        return MotionHeight(h, False, n_pairs, n_clear, spread, peak, f"only {n_pairs} frame pairs")
     still = float(np.mean(stills))
+
+    def result(ok: bool, why: str) -> MotionHeight:
+        return MotionHeight(h, ok, n_pairs, n_clear, spread, peak, why, still)
+
+    if n_pairs < cfg.min_pairs:
+        return result(False, f"only {n_pairs} frame pairs")
     if still >= max(2.0 * peak, cfg.min_peak):
-        return MotionHeight(h, False, n_pairs, n_clear, spread, peak, "the picture matches far better unmoved (static content)", still)
+        return result(False, "the picture matches far better unmoved (static content)")
     if peak < cfg.min_peak:
-        return MotionHeight(h, False, n_pairs, n_clear, spread, peak, "no clear match (few edges across the road)", still)
+        return result(False, "no clear match (few edges across the road)")
     if spread is None or spread > cfg.max_spread:
-        return MotionHeight(h, False, n_pairs, n_clear, spread, peak, "parts of the clip disagree", still)
-    return MotionHeight(h, True, n_pairs, n_clear, spread, peak, "ok", still)
+        return result(False, "parts of the clip disagree")
+    return result(True, "ok")
 
 
 def _pairs(idx, s_cum, heights, n_t: int, n_x: int, cfg: MotionHeightConfig):
@@ -285,22 +291,6 @@ def _time_groups(times: np.ndarray, max_gap: int, n: int) -> np.ndarray:
     out = np.zeros(len(times), int)
     out[order] = np.arange(len(times)) * n // max(len(times), 1)
     return out
-
-
-def _fast_len(n: int) -> int:
-    """The smallest 2^a 3^b 5^c >= n (a fast FFT length)."""
-    best = 1 << int(math.ceil(math.log2(max(n, 1))))
-    p5 = 1
-    while p5 < best:
-        p35 = p5
-        while p35 < best:
-            m = p35
-            while m < n:
-                m *= 2
-            best = min(best, m)
-            p35 *= 3
-        p5 *= 5
-    return best
 
 
 def _parabola_peak(x: np.ndarray, y: np.ndarray, k: int) -> float:

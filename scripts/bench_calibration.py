@@ -160,8 +160,7 @@ def main(argv=None) -> int:
             if rej is not None:
                 row.update(status=f"rejected ({rej.reason})", message=rej.message)
             else:
-                # the lane-width prior's height: prior / BEV lane width at height 1
-                h_prior = 3.6 * cal.camera_height / cal.residuals["lane_width_m"]
+                h_prior = prior_height(cal.camera_height, cal.residuals["lane_width_m"], 3.6)
                 h_scaled = h_prior * row["lane_width_true"] / 3.6
                 mh = cal.method.get("motion_height") or {}
                 row.update(
@@ -188,6 +187,12 @@ def main(argv=None) -> int:
     return 0
 
 
+def prior_height(camera_height: float, lane_width_m: float, prior: float) -> float:
+    """The height the lane-width prior alone gives: prior / BEV lane width at height 1, that width
+    being the measured lane width over the calibration's height."""
+    return prior * camera_height / lane_width_m
+
+
 def dataset_errors(dataset: Path, truth: Path) -> int:
     """Print the camera errors of a built dataset's accepted clips, by height source."""
     rows = []
@@ -198,9 +203,9 @@ def dataset_errors(dataset: Path, truth: Path) -> int:
         cal, cam = json.loads(cal_path.read_text()), json.loads(cam_path.read_text())
         rows.append({"source": cal["method"]["height_source"],
                      "h": 100.0 * abs(cal["camera_height"] / cam["camera_height"] - 1.0),
-                     # the lane-width prior's height: prior / BEV lane width at height 1
-                     "h_prior": (100.0 * abs(cal["method"]["lane_width"] * cal["camera_height"] / cal["residuals"]["lane_width_m"]
-                                         / cam["camera_height"] - 1.0) if cal["method"].get("lane_width") else None),
+                     "h_prior": (100.0 * abs(prior_height(cal["camera_height"], cal["residuals"]["lane_width_m"],
+                                                          cal["method"]["lane_width"]) / cam["camera_height"] - 1.0)
+                                 if cal["method"].get("lane_width") else None),
                      "yaw": abs(cal["yaw_deg"] - cam["yaw_deg"]), "pitch": abs(cal["pitch_deg"] - cam["pitch_deg"])})
     if not rows:
         print(f"{dataset}: no calibrated clip with a truth in {truth}", file=sys.stderr)
