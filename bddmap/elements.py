@@ -378,10 +378,16 @@ def run_stage(clip, config: ElementsConfig = ElementsConfig(), force: bool = Fal
     else:
         bar = progress(total=len(used), desc="elements", quiet=quiet, unit="frame")
 
+        # decoded as the pixel-map pass decodes them (the detector's rows, one sequential
+        # pass), so the result is the same whether or not the pixel-map pass shared them
+        rows = EvidencePass(poses, cal.K, cal.camera_from_ego, hood, config, used).rows(cal.width, H)
+        wanted = set(used)
+
         def frames():
             with VideoReader(video, frame_count=n) as v:
-                for i in used:
-                    yield i, v.read(i)
+                for i, frame in v.iter_bands(rows, 0, n, max(1, int(config.frame_step))):
+                    if i in wanted:
+                        yield i, frame
 
         # decode in a background thread (OpenCV releases the GIL): decoding and projection overlap
         res = extract_elements(_prefetch(frames()), poses, cal.K, cal.camera_from_ego, hood, config,

@@ -88,6 +88,25 @@ def test_rerun_skips_when_up_to_date(truth_clip):
     assert not elements.run_stage(clip, ElementsConfig(frame_step=4), force=True).skipped
 
 
+def test_own_decode_gives_what_the_pixel_map_pass_shares(truth_clip, tmp_path):
+    """A resumed batch may run the elements stage alone (its pixel map already done): it then
+    decodes the frames itself, and must find exactly what the shared pixel-map pass found."""
+    import shutil
+
+    from bddmap.clipdir import ClipDir
+
+    _, clip, _ = truth_clip
+    copy = ClipDir(shutil.copytree(clip.root, tmp_path / clip.root.name))
+    ev = elements.SharedEvidence()
+    pixelmap.run_stage(copy, force=True, frame_consumer=ev)
+    shared = elements.run_stage(copy, force=True, evidence=ev)
+    own = elements.run_stage(copy, force=True)
+    assert shared.report["decode"] == "shared with the pixel-map pass" and own.report["decode"] == "own"
+    assert shared.annotation.elements
+    a, b = (json.loads(json.dumps([e.to_json() for e in r.annotation.elements])) for r in (shared, own))
+    assert a == b
+
+
 def test_config_refuses_unknown_keys():
     assert ElementsConfig.from_json({"frame_step": 2}).frame_step == 2
     with pytest.raises(BddmapError, match="unknown key"):
