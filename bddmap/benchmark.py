@@ -763,22 +763,26 @@ def results_markdown(results: dict) -> str:
             name = "All" if c == "all" else _CLASS_TITLES[c]
             vals = [_f(sc[m]["all"] if c == "all" else sc[m]["classes"][c]["iou"]) for m in cols]
             L.append(f"| {name} | " + " | ".join(vals) + " |")
-    # table 4
+    # table 4: the paper's shape (classes x noise levels x methods), once for the methods at the given
+    # poses and once more for the "+ reg" rows, then All alone as methods x noise levels
     lvls = [_level_key(s) for s in sorted(cfg["noise_levels"])]
     methods = _main_methods(cfg["methods"])
+    plain = [m for m in methods if not m.endswith(REG)]
     L += ["", "## Table 4: pose noise (scene level)", "",
           "Gaussian noise of sigma degrees on the yaw and sigma metres on x and y of the poses used for "
-          "fusion; ground truth at the true poses.", "",
-          "| Noise | " + " | ".join(f"[{s}, {s}] {method_label(m)}" for s in lvls for m in methods) + " |",
-          "|---|" + "---|" * (len(lvls) * len(methods))]
-    for c in list(CLASSES) + ["all"]:
-        name = "All" if c == "all" else _CLASS_TITLES[c]
-        vals = []
-        for s in lvls:
-            for m in methods:
-                t = res["scene"].get(s, {}).get(m)
-                vals.append("–" if t is None else _f(t["all"] if c == "all" else t["classes"][c]["iou"]))
-        L.append(f"| {name} | " + " | ".join(vals) + " |")
+          "fusion; ground truth at the true poses."]
+    for group, title in ((plain, None), ([m for m in methods if m.endswith(REG)], "registered")):
+        if not group:
+            continue
+        if title:
+            L += ["", "The same at the poses refined by registration (`--register`), from the noisy poses alone:"]
+        L += _noise_table(res, lvls, group)
+    if len(methods) > len(plain):
+        L += ["", "All, one row per method:", "",
+              "| Method | " + " | ".join(f"[{s}, {s}]" for s in lvls) + " |", "|---|" + "---|" * len(lvls)]
+        for m in methods:
+            L.append(f"| {method_label(m)} | " + " | ".join(
+                _f(res["scene"].get(s, {}).get(m, {}).get("all")) for s in lvls) + " |")
     head_rows = results.get("comparisons", {}).get("headline") or {}
     if head_rows:
         L += ["", "The paper's headline: NeMO at the largest noise level against the noise-free baselines "
@@ -811,6 +815,21 @@ def results_markdown(results: dict) -> str:
         L.append(f"- time: {tm.get('total_s')} s in all ({tm.get('fusion_s')} s fusion, "
                  f"{tm.get('scoring_s')} s rasterizing + scoring)")
     return "\n".join(L) + "\n"
+
+
+def _noise_table(res: dict, lvls: list[str], methods: list[str]) -> list[str]:
+    """Table 4 in the paper's shape: a row per class and All, a column per noise level and method."""
+    L = ["", "| Noise | " + " | ".join(f"[{s}, {s}] {method_label(m)}" for s in lvls for m in methods) + " |",
+         "|---|" + "---|" * (len(lvls) * len(methods))]
+    for c in list(CLASSES) + ["all"]:
+        name = "All" if c == "all" else _CLASS_TITLES[c]
+        vals = []
+        for s in lvls:
+            for m in methods:
+                t = res["scene"].get(s, {}).get(m)
+                vals.append("–" if t is None else _f(t["all"] if c == "all" else t["classes"][c]["iou"]))
+        L.append(f"| {name} | " + " | ".join(vals) + " |")
+    return L
 
 
 def _signed(v: float) -> str:

@@ -380,6 +380,15 @@ def test_register_adds_refined_pose_rows_and_the_headline(tmp_path):
     assert head["nemo+reg@0.5 - maxpool@0"]["delta"] == pytest.approx(want, abs=1e-6)
     md = (out / "results.md").read_text()
     assert "| Overwrite + reg |" in md and "NeMO + reg [0.5, 0.5] − Maxpool [0, 0]" in md and "registration" in md
+    # table 4 keeps the paper's shape (3 methods x 2 levels), the registered rows in a second table of that
+    # shape, and All as one row per method
+    t4 = md[md.index("## Table 4"):md.index("The paper's headline")]
+    heads = [ln for ln in t4.splitlines() if ln.startswith("| Noise |")]
+    assert len(heads) == 2 and all(ln.count("|") == 3 * 2 + 2 for ln in heads)
+    assert "+ reg" not in heads[0] and heads[1].count("+ reg") == 6
+    rows = {ln.split(" | ")[0][2:]: ln for ln in t4.splitlines() if ln.startswith("| ") and not ln.startswith("| Noise") and "+ reg |" in ln}
+    assert set(rows) == {"Overwrite + reg", "Maxpool + reg", "NeMO + reg"}
+    assert rows["NeMO + reg"].endswith(f"| {sc['nemo+reg']['all']:.1f} |")
     # without 0 among the levels there is no headline
     res2 = run_benchmark(BenchmarkConfig(ds, methods=("overwrite",), noise=(0.5,), predictions=pred,
                                          out=tmp_path / "o2", quiet=True, figures=0))
