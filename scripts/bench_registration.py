@@ -7,7 +7,8 @@ On a benchmark's saved predictions (one split):
    the track (RMS and median of |error|, metres, in the true pose's ego frame), at every noise
    level of the benchmark's noise model and seed;
 2. which component of the noise costs the scene-level All mIoU: Overwrite and Maxpool with the
-   noise on one component at a time (along the track, across it, yaw), scored as the benchmark scores.
+   noise on one component at a time (along the track, across it, yaw), and on all but the lateral one
+   (along + yaw: what a perfect lateral registration would leave), scored as the benchmark scores.
 
     .venv/bin/python scripts/bench_registration.py DATASET [--predictions DIR] [--split val] [--noise 0,0.5]
 """
@@ -38,7 +39,8 @@ def ego_errors(est: np.ndarray, true: np.ndarray) -> np.ndarray:
 
 
 def component_noise(component: str):
-    """The benchmark's noise model restricted to one component (ego along / across, or yaw)."""
+    """The benchmark's noise model restricted to some components: ``along``, ``across``, ``yaw`` or
+    several joined by ``+`` (``along+yaw``: what an exact lateral registration would leave)."""
 
     def noise(poses, sigma, rng):
         p = np.array(poses, dtype=np.float64, copy=True).reshape(-1, 3)
@@ -46,13 +48,14 @@ def component_noise(component: str):
             return p
         e = rng.normal(0.0, float(sigma), size=p.shape)
         c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
-        if component == "along":
+        parts = component.split("+")
+        if "along" in parts:
             p[:, 0] += c * e[:, 0]
             p[:, 1] += s * e[:, 0]
-        elif component == "across":
+        if "across" in parts:
             p[:, 0] -= s * e[:, 1]
             p[:, 1] += c * e[:, 1]
-        else:
+        if "yaw" in parts:
             p[:, 2] += np.deg2rad(e[:, 2])
         return p
 
@@ -95,12 +98,12 @@ def main() -> int:
             print(f"| {lv:g} | {name} | {rms[0]:.3f} | {med[0]:.3f} | {rms[1]:.3f} | {med[1]:.3f} | {cost} |")
 
     top = max(levels)
-    print(f"\nScene-level All mIoU with noise {top:g} on one component only (Overwrite / Maxpool):\n")
+    print(f"\nScene-level All mIoU with noise {top:g} on some components only (Overwrite / Maxpool):\n")
     print("| noise on | Overwrite | Maxpool |")
     print("|---|---|---|")
     original = bm.pose_noise
     try:
-        for comp in ("none", "along", "across", "yaw", "all"):
+        for comp in ("none", "along", "across", "yaw", "along+yaw", "all"):
             if comp not in ("none", "all"):
                 bm.pose_noise = component_noise(comp)
             else:
