@@ -8,7 +8,10 @@ On a benchmark's saved predictions (one split):
    level of the benchmark's noise model and seed;
 2. which component of the noise costs the scene-level All mIoU: Overwrite and Maxpool with the
    noise on one component at a time (along the track, across it, yaw), and on all but the lateral one
-   (along + yaw: what a perfect lateral registration would leave), scored as the benchmark scores.
+   (along + yaw: what a perfect lateral registration would leave), scored as the benchmark scores;
+3. what the frame-pair registrations of the pose graph measure at the largest noise level: how much
+   of the true relative offset (along and across the track) they recover, for the pairs whose
+   agreement falls off most sharply along the track (a crossing, a stop line) and for the others.
 
     .venv/bin/python scripts/bench_registration.py DATASET [--predictions DIR] [--split val] [--noise 0,0.5]
 """
@@ -28,7 +31,9 @@ from bddmap.annotation import load_annotation
 from bddmap.metrics_iou import IoUAccumulator
 from bddmap.nemo.baselines import Maxpool, Overwrite
 from bddmap.nemo.predictions import ground_truth_path
-from bddmap.nemo.register import Registration, refine_trajectory
+from bddmap.nemo.baselines import RangeWeightedMean
+from bddmap.nemo.model import StreamFuser
+from bddmap.nemo.register import Registration, refine_pose, refine_trajectory
 
 
 def ego_errors(est: np.ndarray, true: np.ndarray) -> np.ndarray:
@@ -60,6 +65,37 @@ def component_noise(component: str):
         return p
 
     return noise
+
+
+def pair_measurements(p, noisy: np.ndarray, neighbours: int = 3) -> np.ndarray:
+    """The frame-pair offsets ``refine_trajectory`` measures (each frame against each of its
+    ``neighbours`` predecessors alone, yaw fixed), beside the true ones: rows of (measured along,
+    measured across, true along, true across, curvature along, curvature across), in the ego frame
+    of the later frame's noisy pose (m, 1/m^2)."""
+    base = Registration()
+    pair = Registration(**{**base.to_dict(), "angles": (0.0,), "min_gain": 0.0})
+    ref = StreamFuser(RangeWeightedMean(p.bev_grid, base.reference_length), p.bev_grid)
+    frames = [torch.as_tensor(np.asarray(x), dtype=torch.float32) for x in p.probs]
+    masks = [None if p.mask is None else torch.as_tensor(np.asarray(m)).bool() for m in p.mask]
+    true_fix = p.poses[:, :2] - noisy[:, :2]  # the correction each noisy pose needs
+    rows = []
+    for s_ in range(len(noisy) - 1):
+        ref.reset()
+        ref.step(frames[s_], noisy[s_], masks[s_])
+        for t in range(s_ + 1, min(len(noisy), s_ + 1 + neighbours)):
+            q, info = refine_pose(ref.read, frames[t], masks[t], noisy[t], p.bev_grid, pair)
+            if "curvature" not in info:
+                continue
+            c, sn = np.cos(noisy[t, 2]), np.sin(noisy[t, 2])
+            to_ego = np.array([[c, sn], [-sn, c]])
+            rows.append([*(to_ego @ (q[:2] - noisy[t, :2])), *(to_ego @ (true_fix[t] - true_fix[s_])),
+                         *info["curvature"]])
+    return np.array(rows).reshape(-1, 6)
+
+
+def _slope(meas: np.ndarray, true: np.ndarray) -> float:
+    """Least-squares slope of the measured offsets on the true ones (1: unbiased, 0: no information)."""
+    return float(meas @ true / max(float(true @ true), 1e-12))
 
 
 def main() -> int:
@@ -98,6 +134,20 @@ def main() -> int:
             print(f"| {lv:g} | {name} | {rms[0]:.3f} | {med[0]:.3f} | {rms[1]:.3f} | {med[1]:.3f} | {cost} |")
 
     top = max(levels)
+    rows = np.concatenate([pair_measurements(p, bm.pose_noise(p.poses, top, bm._noise_rng(args.seed, p.clip_id, top)))
+                           for p, _ in scenes])
+    print(f"\nWhat the frame pairs measure at noise {top:g} (each frame against each of its 3 predecessors "
+          "alone): slope of the measured offset on the true one (1 = unbiased, 0 = no information) and the "
+          "RMS error, by how sharply the agreement falls off along the track:\n")
+    print("| pairs | n | along slope | along RMS error | across slope | across RMS error |")
+    print("|---|---|---|---|---|---|")
+    if len(rows):
+        sharp = rows[:, 4] >= np.quantile(rows[:, 4], 0.9)
+        for name, sel in (("all", np.ones(len(rows), bool)), ("sharpest 10 % along", sharp), ("the other 90 %", ~sharp)):
+            r = rows[sel]
+            err = r[:, :2] - r[:, 2:4]
+            print(f"| {name} | {len(r)} | {_slope(r[:, 0], r[:, 2]):.2f} | {np.sqrt((err[:, 0] ** 2).mean()):.3f} | "
+                  f"{_slope(r[:, 1], r[:, 3]):.2f} | {np.sqrt((err[:, 1] ** 2).mean()):.3f} |")
     print(f"\nScene-level All mIoU with noise {top:g} on some components only (Overwrite / Maxpool):\n")
     print("| noise on | Overwrite | Maxpool |")
     print("|---|---|---|")
