@@ -41,7 +41,7 @@ from bddmap.annotation import Annotation, load_annotation, save_annotation
 from bddmap.clipdir import ClipDir, file_fingerprint
 from bddmap.errors import InputError
 from bddmap.geometry import GeoOrigin, PixelmapGrid, project_ego_points, transform_points, world_from_ego
-from bddmap.io import atomic_path, read_json, write_json
+from bddmap.io import atomic_path, backup, read_json, write_json
 
 __all__ = [
     "CLASS_COLORS",
@@ -131,25 +131,6 @@ class ReviewPaths:
     @property
     def pixelmap(self) -> Path:
         return self.root / "pixelmap.png"
-
-
-def _stamp() -> str:
-    t = time.time()
-    return time.strftime("%Y%m%dT%H%M%S", time.gmtime(t)) + f".{int((t % 1) * 1000):03d}Z"
-
-
-def backup(path: Path, history: Path, prefix: str) -> Path:
-    """Copy ``path`` into ``history/<prefix>-<UTC time>.json`` (never replacing a file there)."""
-    history.mkdir(parents=True, exist_ok=True)
-    stamp = _stamp()
-    target = history / f"{prefix}-{stamp}.json"
-    n = 1
-    while target.exists():
-        target = history / f"{prefix}-{stamp}-{n}.json"
-        n += 1
-    with atomic_path(target) as tmp:
-        shutil.copyfile(path, tmp)
-    return target
 
 
 # =========================================================================== the view of the map

@@ -11,7 +11,9 @@ import contextlib
 import json
 import math
 import os
+import shutil
 import tempfile
+import time
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -91,6 +93,28 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
     return Path(path)
+
+
+def utc_stamp() -> str:
+    """The current UTC time as ``YYYYmmddTHHMMSS.mmmZ`` (file names of kept copies)."""
+    t = time.time()
+    return time.strftime("%Y%m%dT%H%M%S", time.gmtime(t)) + f".{int((t % 1) * 1000):03d}Z"
+
+
+def backup(path: str | os.PathLike, history: str | os.PathLike, prefix: str) -> Path:
+    """Copy ``path`` into ``history/<prefix>-<UTC time>.json`` (never replacing a file there), atomically;
+    the copy's path.  Used before a user's file (an annotation, a review draft) is replaced."""
+    history = Path(history)
+    history.mkdir(parents=True, exist_ok=True)
+    stamp = utc_stamp()
+    target = history / f"{prefix}-{stamp}.json"
+    n = 1
+    while target.exists():
+        target = history / f"{prefix}-{stamp}-{n}.json"
+        n += 1
+    with atomic_path(target) as tmp:
+        shutil.copyfile(path, tmp)
+    return target
 
 
 def read_json(path: str | os.PathLike, what: str = "JSON file", allow_nan: bool = False) -> Any:

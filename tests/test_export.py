@@ -192,7 +192,12 @@ def test_import_labelme_new_shapes_and_errors(tmp_path, capsys):
     # the review exists now: no overwrite without --overwrite
     code, _, err = run_cli(["import-labelme", f, clip], capsys)
     assert code == 1 and "--overwrite" in err and "annotation.json" in err
-    assert run_cli(["import-labelme", f, clip, "--overwrite"], capsys)[0] == 0
+    # --overwrite replaces it, but the reviewed file is kept in review/history/ and said so
+    before = (clip / "annotation.json").read_bytes()
+    code, out, _ = run_cli(["import-labelme", f, clip, "--overwrite"], capsys)
+    kept = sorted((clip / "review" / "history").glob("annotation-*.json"))
+    assert code == 0 and len(kept) == 1 and kept[0].read_bytes() == before and str(kept[0]) in out
+    assert json.loads((clip / "annotation.json").read_text())["produced_by"]["previous"] == str(kept[0])
 
     bad = json.loads(json.dumps(doc))
     bad["shapes"][2]["label"] = "curb"

@@ -176,12 +176,14 @@ def from_labelme(
 
 def import_labelme(labelme_path, clip_dir, out=None, overwrite: bool = False):
     """Read a LabelMe document of a clip's pixel map back into an annotation and save it
-    (default ``<clip>/annotation.json``, source ``review``).  Returns (path, annotation)."""
+    (default ``<clip>/annotation.json``, source ``review``).  A file it replaces (``overwrite``) is
+    copied to ``<clip>/review/history/<name>-<UTC time>.json`` first.  Returns (path, annotation, that
+    copy or None)."""
     from pathlib import Path
 
     from ..annotation import save_annotation
     from ..clipdir import ClipDir
-    from ..io import read_json
+    from ..io import backup, read_json
     from .inputs import load_pixelmap
     from .output import check_free
 
@@ -193,6 +195,10 @@ def import_labelme(labelme_path, clip_dir, out=None, overwrite: bool = False):
     ann = from_labelme(obj, pm.grid, pm.clip_id, pm.geo_origin, path=labelme_path)
     target = Path(out) if out is not None else clip.path("annotation")
     check_free([target], overwrite)
-    record = {"stage": "import-labelme", "labelme_file": str(labelme_path), "shapes": len(ann.elements)}
+    # the file replaced may hold a reviewer's work: it is copied to the clip's review/history/ first
+    # (as a review save does), and the copy is named in the new file's record
+    kept = backup(target, clip.root / "review" / "history", target.stem) if target.is_file() else None
+    record = {"stage": "import-labelme", "labelme_file": str(labelme_path), "shapes": len(ann.elements),
+              "previous": None if kept is None else str(kept)}
     save_annotation(target, ann, record)
-    return target, ann
+    return target, ann, kept
