@@ -341,6 +341,19 @@ def test_no_overwrite_without_flag(tmp_path, capsys):
     assert not [p for p in out.rglob("*") if ".tmp" in p.name]
 
 
+def test_export_into_the_clip_folder_itself_is_refused(tmp_path, capsys):
+    """--out the folder holding the clips (a dataset's clips/): the bddmap export of a clip would be
+    its own annotation.json; refused even with --overwrite, and the review is untouched."""
+    clips = tmp_path / "clips"
+    make_clip(clips / "clipA", review=True)
+    before = (clips / "clipA" / "annotation.json").read_bytes()
+    for extra in ([], ["--overwrite"]):
+        code, _, err = run_cli(["export", clips / "clipA", "--format", "bddmap", "--out", clips, *extra], capsys)
+        assert code == 1 and "clip folder" in err and len(err.strip().splitlines()) == 1, err
+    assert (clips / "clipA" / "annotation.json").read_bytes() == before
+    assert run_cli(["export", clips / "clipA", "--format", "bddmap", "--out", tmp_path / "o"], capsys)[0] == 0
+
+
 def test_all_clips_checked_before_anything_is_written(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
     make_clip(a, "clipA")

@@ -176,6 +176,12 @@ def export_clips(
                 inp.clip.root,
             )
         seen[inp.ann.clip_id] = inp.clip.root
+    sources = {inp.clip.root.resolve(): inp.clip.root for inp in inputs}
+    for inp in inputs:
+        dest = (out / inp.ann.clip_id).resolve()
+        if dest in sources:  # e.g. --out the dataset's clips/ folder: the export would replace the clip's own files
+            raise InputError(f"--out {out} would write {inp.ann.clip_id}'s export into the clip folder "
+                             f"{sources[dest]} itself (its annotation.json); choose another folder", out)
         check_free([out / inp.ann.clip_id / t for t in _targets(fmt, opts)], overwrite)
     written: list[Path] = []
     for inp in inputs:
