@@ -107,6 +107,12 @@ def test_wrong_stage_or_config_fails_cleanly(ds, tiny_frontend, tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert rc == 1 and "is a fusion checkpoint; refusing to overwrite it" in err
     assert load_fusion(fusion)[1]["stage"] == "fusion"
+    # ... nor a file that is no checkpoint of ours
+    notes = tmp_path / "notes.pt"
+    notes.write_text("my notes")
+    rc = main(["train", str(ds), "--stage", "frontend", "--epochs", "1", "--quiet", "--out", str(notes)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and "not a bddmap checkpoint" in err and str(notes) in err and notes.read_text() == "my notes"
     # a damaged frontend checkpoint
     bad = tmp_path / "bad.pt"
     bad.write_bytes(tiny_frontend.checkpoint.read_bytes()[:300])

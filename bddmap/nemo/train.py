@@ -157,7 +157,8 @@ def _default_out(data: NemoData, name: str) -> Path:
 
 
 def _check_out(out: Path, stage: str) -> None:
-    """Refuse to overwrite a checkpoint of the other stage (a rerun of the same stage replaces its file)."""
+    """Refuse to overwrite a checkpoint of the other stage, or a file that is no bddmap checkpoint
+    (a rerun of the same stage replaces its own checkpoint)."""
     import warnings
 
     from .checkpoint import FORMAT as FUSION_FORMAT
@@ -170,9 +171,12 @@ def _check_out(out: Path, stage: str) -> None:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            fmt = torch.load(out, map_location="cpu", weights_only=True).get("format")
+            obj = torch.load(out, map_location="cpu", weights_only=True)
+        fmt = obj.get("format") if isinstance(obj, dict) else None
     except Exception:
-        return  # not a checkpoint (or damaged): replaced
+        fmt = None
+    if fmt not in (FUSION_FORMAT, FRONTEND_FORMAT):  # somebody's file, not a checkpoint of ours: kept
+        raise InputError("exists and is not a bddmap checkpoint; refusing to overwrite it (choose another --out)", out)
     other = {"frontend": FUSION_FORMAT, "fusion": FRONTEND_FORMAT}[stage]
     if fmt == other:
         what = "fusion" if stage == "frontend" else "frontend"
