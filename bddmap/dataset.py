@@ -191,12 +191,15 @@ def scene_split(clip_ids: list[str], val_fraction: float = 46 / 446, seed: str =
     ``previous`` (an earlier ``splits.json``: ``{"train": [...], "val": [...]}``): its scenes
     keep their side, so a dataset that grows keeps its val scenes and its benchmark stays
     comparable; only the scenes new to it are split, by the same rule with
-    ``val_fraction`` of the new ones (``0``: all to train) and no minimum of one.
+    ``val_fraction`` of the new ones (``0``: all to train) and no minimum of one.  Its
+    ``retired`` lists (scenes of an earlier build not accepted in a later one) count as its
+    scenes too: a scene that comes back returns to its side.
     """
     if previous is not None:
         ids = set(clip_ids)
-        val = ids & set(previous.get("val", ()))
-        train = (ids & set(previous.get("train", ()))) - val
+        retired = previous.get("retired") or {}
+        val = ids & (set(previous.get("val", ())) | set(retired.get("val", ())))
+        train = (ids & (set(previous.get("train", ())) | set(retired.get("train", ())))) - val
         new = _hash_order(ids - val - train, seed)
         n_val = int(round(val_fraction * len(new)))
         return {"val": sorted(val | set(new[:n_val])), "train": sorted(train | set(new[n_val:]))}
@@ -216,7 +219,23 @@ def previous_split(path: Path) -> dict | None:
     if not (isinstance(d, dict) and d.get("format") == "bddmap.splits" and isinstance(d.get("train"), list)
             and isinstance(d.get("val"), list) and all(isinstance(c, str) for c in d["train"] + d["val"])):
         raise InputError("not a bddmap splits file (delete it or pass --resplit to split anew)", path)
-    return {"train": d["train"], "val": d["val"]}
+    retired = d.get("retired") or {}
+    if not (isinstance(retired, dict) and all(isinstance(retired.get(k, []), list) for k in ("train", "val"))
+            and all(isinstance(c, str) for k in ("train", "val") for c in retired.get(k, []))):
+        raise InputError("not a bddmap splits file: 'retired' must hold train / val lists of clip ids "
+                         "(delete it or pass --resplit to split anew)", path)
+    return {"train": d["train"], "val": d["val"],
+            "retired": {"train": list(retired.get("train", [])), "val": list(retired.get("val", []))}}
+
+
+def _previous_rows(path: Path) -> dict[str, dict]:
+    """The rows of an existing ``index.json`` by clip id (empty when there is none or it is unreadable:
+    it is this command's own output and only tells which clips an earlier run built)."""
+    try:
+        d = read_json(path)
+        return {r["clip_id"]: r for r in d["clips"] if isinstance(r, dict) and isinstance(r.get("clip_id"), str)}
+    except (InputError, KeyError, TypeError):
+        return {}
 
 
 def training_clips(frame_counts: dict[str, int], fps: dict[str, float], T: int = 4, D: int = 4,
@@ -319,7 +338,11 @@ def build_dataset(videos_dir, info_dir, out, workers: int | None = None, limit: 
 
     An existing ``splits.json`` is kept: its scenes stay on their side and only new
     accepted scenes are split (``scene_split(previous=...)``); ``resplit`` splits
-    every scene anew."""
+    every scene anew.  Clips an earlier run built and this one does not process
+    (``limit``, a video no longer in ``videos_dir``) keep their ``index.json`` row and
+    their side while their clip folder exists; scenes of the earlier split not
+    accepted now are listed under ``retired`` and return to their side if accepted
+    again."""
     from .progress import progress
 
     out = Path(out)
@@ -332,6 +355,7 @@ def build_dataset(videos_dir, info_dir, out, workers: int | None = None, limit: 
     previous = None if resplit else previous_split(out / "splits.json")  # checked before any clip is processed
     out.mkdir(parents=True, exist_ok=True)
     index_path = out / "index.json"
+    earlier = _previous_rows(index_path)
     rows: dict[str, dict] = {}
     executor = executor or LocalExecutor(workers or os.cpu_count() or 1)
     t0 = time.perf_counter()
@@ -347,15 +371,28 @@ def build_dataset(videos_dir, info_dir, out, workers: int | None = None, limit: 
         bar.update(1)
         bar.set_postfix_str(f"{sum(r['status'] == 'accepted' for r in rows.values())} accepted")
     bar.close()
+    # clips an earlier run built that this one did not look at (--limit, a video moved away) stay in the
+    # dataset while their folder does: their rows and their side of the split are kept
+    for cid, row in earlier.items():
+        if cid not in rows and (out / "clips" / cid / "clip.json").is_file():
+            rows[cid] = row
+    save_index()
     all_rows = [rows[k] for k in sorted(rows)]
     accepted = [r["clip_id"] for r in all_rows if r["status"] == "accepted"]
     split = scene_split(accepted, val_fraction, previous=previous)
+    # scenes of the earlier split not accepted now keep their side for when they come back
+    retired = {}
+    if previous is not None:
+        now = set(accepted)
+        for side in ("train", "val"):
+            retired[side] = sorted((set(previous[side]) | set(previous["retired"][side])) - now)
     fcount, fps = {}, {}
     for cid in split["train"]:
         m = read_json(out / "clips" / cid / "clip.json")
         fcount[cid], fps[cid] = int(m["frame_count"]), float(m["fps"])
     write_json(out / "splits.json", {"format": "bddmap.splits", "version": 1, "val_fraction": val_fraction,
                                      "train": split["train"], "val": split["val"],
+                                     **({"retired": retired} if any(retired.values()) else {}),
                                      "training_clips": {"T": T, "D": D, "sample_hz": sample_hz,
                                                         "clips": training_clips(fcount, fps, T, D, sample_hz)}})
     stats = {"elements": element_stats(out, accepted)}

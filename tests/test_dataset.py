@@ -261,3 +261,38 @@ def test_ray_address_needs_ray_executor(source, tmp_path, capsys):
                  "--ray-address", "auto"]) == 2
     assert capsys.readouterr().err.strip().splitlines() == [
         "bddmap build-dataset: error: --ray-address needs --executor ray"]
+
+
+def test_clips_left_out_of_a_run_keep_their_rows_and_sides(synth_clip, tmp_path):
+    """A run over part of the videos (--limit, a video moved away) keeps the other scenes' rows and
+    sides; a scene that drops out of the dataset is 'retired' and returns to its side."""
+    ds = tmp_path / "ds"
+    videos, info = tmp_path / "videos", tmp_path / "info"
+    videos.mkdir()
+    info.mkdir()
+    for seed in (11, 13):  # two straight clips: both accepted, one val and one train
+        s = synth_clip(seed=seed, scenario="straight", **CLIP)
+        shutil.copy(s.video, videos)
+        shutil.copy(s.info, info)
+    argv = ["build-dataset", str(videos), str(info), "--out", str(ds), "--workers", "1", "--quiet"]
+    assert main(argv) == 0
+    splits = json.loads((ds / "splits.json").read_text())
+    rows = _rows(ds)
+    assert len(splits["val"]) == 1 and len(splits["train"]) == 1 and "retired" not in splits
+    val_id, train_id = splits["val"][0], splits["train"][0]
+    # the val scene's video moved away: its folder is still there, so it stays, row and side
+    (videos / f"{val_id}.mov").rename(tmp_path / f"{val_id}.mov")
+    assert main(argv) == 0
+    kept = json.loads((ds / "splits.json").read_text())
+    assert (kept["train"], kept["val"]) == (splits["train"], splits["val"]) and _rows(ds) == rows
+    # ... its folder deleted too: it leaves the split, remembered as retired on its side
+    shutil.rmtree(ds / "clips" / val_id)
+    assert main(argv) == 0
+    gone = json.loads((ds / "splits.json").read_text())
+    assert gone["val"] == [] and gone["train"] == [train_id] and gone["retired"] == {"train": [], "val": [val_id]}
+    assert set(_rows(ds)) == {train_id}
+    # back again: val, where it was (a new scene alone would go to train: 10 % of one scene rounds to 0)
+    (tmp_path / f"{val_id}.mov").rename(videos / f"{val_id}.mov")
+    assert main(argv) == 0
+    back = json.loads((ds / "splits.json").read_text())
+    assert (back["train"], back["val"]) == (splits["train"], splits["val"]) and "retired" not in back
