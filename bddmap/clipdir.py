@@ -45,6 +45,11 @@ FILES = {
 }
 
 
+#: stems of the files the pipeline stages write (their stale temporary files are removed); not the
+#: annotation, which a review or an import writes
+PIPELINE_TEMPS = frozenset(Path(v).stem for k, v in FILES.items() if k != "annotation")
+
+
 def file_fingerprint(path: str | os.PathLike) -> dict:
     """Cheap, content-sensitive fingerprint: size, mtime and a hash of the first and last MiB."""
     p = Path(path)
@@ -84,14 +89,15 @@ class ClipDir:
         return self
 
     def remove_stale_temps(self) -> int:
-        """Delete temporary files a killed run left behind (``.<name>.<random>.tmp<ext>``,
-        see ``bddmap.io.atomic_path``); the final files are never touched.  Call it only
-        while no other process works on this clip folder."""
+        """Delete temporary files a killed pipeline run left behind (``.<name>.<random>.tmp<ext>``,
+        see ``bddmap.io.atomic_path``) of the pipeline's own files (``PIPELINE_TEMPS``) and reports;
+        the final files are never touched, nor any other file, nor the temporary file of an
+        annotation being saved by a review.  Call it only while no pipeline stage works on this clip."""
         n = 0
-        for d in (self.root, self.root / "reports"):
+        for d, stems in ((self.root, PIPELINE_TEMPS), (self.root / "reports", None)):
             if d.is_dir():
                 for p in d.glob(".*.tmp*"):
-                    if p.is_file():
+                    if p.is_file() and (stems is None or p.name.split(".")[1] in stems):
                         p.unlink(missing_ok=True)
                         n += 1
         return n

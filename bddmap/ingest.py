@@ -26,6 +26,7 @@ from pathlib import Path
 from .clipdir import ClipDir, file_fingerprint
 from .errors import InputError, RejectedClip
 from .info import BDD_ID, check_info_matches, find_info, read_info
+from .io import read_json
 from .schemas import validate_file
 from .video import count_decodable, probe
 
@@ -98,6 +99,34 @@ def load_manifest(clip: ClipDir) -> dict:
     return m
 
 
+def check_clip_folder(clip: ClipDir, clip_id: str) -> None:
+    """Refuse a clip folder that is not this clip's: a file, a folder holding another clip
+    (its ``clip.json`` names another id), or a non-empty folder without ``clip.json`` (somebody's
+    folder: its files could carry the pipeline's names).  Empty, missing, or this clip's: fine."""
+    root = clip.root
+    if root.exists() and not root.is_dir():
+        raise InputError("clip folder expected, found a file", root)
+    if not root.is_dir():
+        return
+    if clip.exists("clip"):
+        try:
+            other = read_json(clip.path("clip"), what="clip.json").get("clip_id")
+        except (InputError, AttributeError):
+            return  # a damaged manifest of ours: ingest writes it anew
+        if isinstance(other, str) and other != clip_id:
+            raise InputError(f"this folder holds clip {other}, not {clip_id}; choose another --out "
+                             "(or delete the folder)", root)
+        return
+    # what a run killed before clip.json was written may leave: its temporary files, reports
+    ours = {"reports"}
+    foreign = [p.name for p in root.iterdir()
+               if p.name not in ours and not (p.name.startswith(".clip.") and ".tmp" in p.name)]
+    if foreign:
+        raise InputError(f"folder is not empty and is not a bddmap clip folder (no clip.json; it holds "
+                         f"{sorted(foreign)[0]!r}{' and more' if len(foreign) > 1 else ''}); choose another --out "
+                         "or an empty folder", root)
+
+
 def ingest(
     video: str | os.PathLike,
     info: str | os.PathLike | None = None,
@@ -113,6 +142,7 @@ def ingest(
         raise InputError("video not found" if not video.exists() else "video expected, found a folder", video)
     info_path = find_info(video, info)
     clip = ClipDir(Path(clip_dir) if clip_dir is not None else default_clip_dir(video))
+    check_clip_folder(clip, video.stem)
     cfg = asdict(config)
     inputs = {"video": video, "info": info_path}
     if not force and clip.is_up_to_date("clip", STAGE, cfg, inputs):

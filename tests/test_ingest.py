@@ -137,6 +137,44 @@ def test_cli_out_folder(bdd_set, tmp_path, capsys):
     assert (out / "clip.json").is_file() and (out / "trajectory.json").is_file()
 
 
+def test_out_folder_of_somebody_else_or_another_clip_is_refused(bdd_set, tmp_path, capsys):
+    """--out never takes over a folder that is not this clip's: the user's files stay as they were."""
+    moving, stationary = (bdd_set / "videos" / f"{n}.mov" for n in (BDD_MOVING, BDD_STATIONARY))
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "calibration.json").write_text('{"my": "own"}')  # a user's file with a pipeline name
+    (mine / ".notes.tmp.md").write_text("draft")
+    assert main(["trajectory", str(moving), "--out", str(mine), "-q"]) == 1
+    _one_line_error(capsys, "not a bddmap clip folder", str(mine))
+    assert sorted(p.name for p in mine.iterdir()) == [".notes.tmp.md", "calibration.json"]
+    assert (mine / "calibration.json").read_text() == '{"my": "own"}'
+    # another clip's folder
+    clip = tmp_path / "clip"
+    assert main(["trajectory", str(moving), "--out", str(clip), "-q"]) == 0
+    manifest = (clip / "clip.json").read_bytes()
+    assert main(["trajectory", str(stationary), "--out", str(clip), "-q"]) == 1
+    _one_line_error(capsys, f"holds clip {BDD_MOVING}, not {BDD_STATIONARY}", str(clip))
+    assert (clip / "clip.json").read_bytes() == manifest
+    # an empty folder, and the clip's own folder again, are fine
+    (tmp_path / "empty").mkdir()
+    assert main(["trajectory", str(moving), "--out", str(tmp_path / "empty"), "-q"]) == 0
+    assert main(["trajectory", str(moving), "--out", str(clip), "-q"]) == 0
+
+
+def test_stale_temps_of_the_pipeline_only(tmp_path):
+    """A killed run's temporary files of the pipeline's outputs go; a user's dot-files and the temporary
+    file of an annotation being saved by a review stay."""
+    clip = ClipDir(tmp_path / "c").ensure()
+    (tmp_path / "c" / "reports").mkdir()
+    stale = [tmp_path / "c" / ".pixelmap.ab12.tmp.png", tmp_path / "c" / ".clip.x9.tmp.json",
+             tmp_path / "c" / "reports" / ".calibration.q1.tmp.json"]
+    kept = [tmp_path / "c" / ".annotation.zz.tmp.json", tmp_path / "c" / ".notes.tmp.md"]
+    for f in stale + kept:
+        f.write_text("x")
+    assert clip.remove_stale_temps() == 3
+    assert not any(f.exists() for f in stale) and all(f.exists() for f in kept)
+
+
 # ------------------------------------------------------------------ every rejection through the CLI
 @pytest.mark.parametrize("reason", sorted(CASES))
 def test_cli_rejections(tmp_path, videos, capsys, reason):
