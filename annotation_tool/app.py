@@ -219,6 +219,11 @@ class ReviewWindow(MainWindow):
             if res.changed:
                 kept = f"; previous version kept as {res.backup.relative_to(self.session.paths.root)}" if res.backup else ""
                 self.show_status_message(f"Saved {res.elements} elements to annotation.json{kept}", 8000)
+                if res.changed_on_disk:
+                    self._warn("annotation.json had changed on disk",
+                               "annotation.json was changed by something else while this review was open "
+                               "(a hand edit, bddmap import-labelme). Your review replaced it; the version "
+                               f"it replaced is kept as {res.backup.relative_to(self.session.paths.root)}.")
             else:
                 self.show_status_message("annotation.json is up to date", 5000)
         else:
@@ -316,4 +321,6 @@ def run_review(clip_dir, max_side: int | None = None, max_pixels: int | None = N
         else:
             state = "no edits; nothing saved"
         print(f"{session.clip_id}: {state}")
+        for kept in session.backups:
+            print(f"{session.clip_id}: the annotation.json it replaced is kept as {kept}")
     return int(rc)

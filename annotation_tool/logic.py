@@ -342,6 +342,10 @@ class ReviewSession:
     opened_from: str  # "review/labelme.json" | "annotation.json" | "elements.json" | "empty"
     notes: list[str] = field(default_factory=list)
     recovered: bool = False  # the draft holds edits not yet in annotation.json
+    # annotation.json as this review last saw it (``file_fingerprint``; None: there was none): a save
+    # that finds it changed on disk (a hand edit, ``bddmap import-labelme``) says so
+    annotation_seen: dict | None = None
+    backups: list[Path] = field(default_factory=list)  # annotation.json versions this review set aside
 
     @property
     def labelme_path(self) -> Path:
@@ -449,10 +453,15 @@ def open_review(clip_dir, max_side: int = DEFAULT_MAX_SIDE, max_pixels: int = DE
             kept = backup(paths.labelme, paths.history, "labelme")
             why = problem or "annotation.json is newer"
             notes.append(f"set aside review/labelme.json ({why}); kept as {kept.relative_to(clip.root)}")
-    session = ReviewSession(paths, pm.clip_id, pm.geo_origin, view, image, opened_from, notes, recovered)
+    session = ReviewSession(paths, pm.clip_id, pm.geo_origin, view, image, opened_from, notes, recovered,
+                            _fingerprint(paths.annotation))
     if not reuse_draft:
         write_draft(session, _labelme_document(ann, view, image, paths.review_dir, opened_from))
     return session
+
+
+def _fingerprint(path: Path) -> dict | None:
+    return file_fingerprint(path) if path.is_file() else None
 
 
 # =========================================================================== saving
@@ -467,6 +476,7 @@ class SaveResult:
     backup: Path | None = None
     elements: int = 0
     error: str | None = None
+    changed_on_disk: bool = False  # annotation.json had changed since the review last saw it (kept as ``backup``)
 
 
 def save_review(session: ReviewSession, doc: dict | None = None) -> SaveResult:
@@ -474,7 +484,10 @@ def save_review(session: ReviewSession, doc: dict | None = None) -> SaveResult:
     into ``annotation.json`` (validated; source ``review``).
 
     The previous ``annotation.json`` is copied to ``review/history/annotation-<UTC>.json``
-    before it is replaced; nothing is written when the elements did not change.
+    before it is replaced (and listed in ``session.backups``); nothing is written when the
+    elements did not change.  ``changed_on_disk`` tells that the file replaced had changed
+    since the review opened or last saved (a hand edit, ``bddmap import-labelme``): the
+    window warns, naming the copy.
     """
     paths = session.paths
     if doc is None:
@@ -492,7 +505,10 @@ def save_review(session: ReviewSession, doc: dict | None = None) -> SaveResult:
         except InputError:
             old = None
         if old is not None and same_elements(old, ann):
+            session.annotation_seen = _fingerprint(paths.annotation)
             return SaveResult(ok=True, changed=False, annotation=paths.annotation, elements=len(ann.elements))
+    on_disk = _fingerprint(paths.annotation)
+    changed_on_disk = on_disk is not None and on_disk != session.annotation_seen
     kept = backup(paths.annotation, paths.history, "annotation") if paths.annotation.is_file() else None
     record = {
         "stage": "review",
@@ -506,7 +522,11 @@ def save_review(session: ReviewSession, doc: dict | None = None) -> SaveResult:
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     save_annotation(paths.annotation, ann, record)
-    return SaveResult(ok=True, changed=True, annotation=paths.annotation, backup=kept, elements=len(ann.elements))
+    session.annotation_seen = _fingerprint(paths.annotation)
+    if kept is not None:
+        session.backups.append(kept)
+    return SaveResult(ok=True, changed=True, annotation=paths.annotation, backup=kept, elements=len(ann.elements),
+                      changed_on_disk=changed_on_disk)
 
 
 def pending_changes(session: ReviewSession) -> bool:

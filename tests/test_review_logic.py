@@ -251,6 +251,27 @@ def test_save_review_converts_backs_up_and_skips_no_ops(clip):
     new = load_annotation(clip / "annotation.json")
     moved = np.asarray(new.elements[0].geometry.coords)[0] - np.asarray(ann.elements[0].geometry.coords)[0]
     np.testing.assert_allclose(moved, [20.0 * s.view.grid.resolution, 0.0], atol=1e-6)
+    assert not res.changed_on_disk and s.backups == [res.backup]
+
+
+def test_save_over_an_annotation_changed_on_disk_says_so_and_keeps_it(clip):
+    """annotation.json edited by something else while the review is open (a hand edit, import-labelme):
+    the review's save replaces it, keeps it in review/history/ and says it had changed."""
+    s = L.open_review(clip)
+    assert L.save_review(s).ok
+    doc = json.loads(s.labelme_path.read_text())
+    doc["shapes"] = doc["shapes"][1:]  # the reviewer deletes a shape in the window ...
+    outside = json.loads((clip / "annotation.json").read_text())
+    outside["elements"][0]["attributes"] = {"note": "hand edit"}  # ... while the file is edited by hand
+    (clip / "annotation.json").write_text(json.dumps(outside))
+    hand = (clip / "annotation.json").read_bytes()
+    res = L.save_review(s, doc)
+    assert res.ok and res.changed and res.changed_on_disk and res.backup.read_bytes() == hand
+    assert s.backups[-1] == res.backup
+    # the review's own next save is no outside change
+    doc["shapes"] = doc["shapes"][1:]
+    res = L.save_review(s, doc)
+    assert res.ok and res.changed and not res.changed_on_disk
 
 
 def test_save_review_adds_a_crossing_and_refuses_invalid_shapes(clip):
