@@ -173,6 +173,24 @@ def test_labelme_round_trip_through_labelme_loader(tmp_path, capsys):
         back = load_annotation(tmp_path / f"{f.stem}.annotation.json")
         assert back.source == "review" and back.clip_id == "clipA"
         assert_same_elements(ann, back, tol=1e-6)
+    # what a reviewer writes in LabelMe's own shape fields survives the import and the next export
+    shapes[0].update(description="curb hidden by a parked car", group_id=3, flags={"occluded": True})
+    lf.save(str(resaved), shapes=shapes, image_path=lf.image_path, image_height=grid.height, image_width=grid.width,
+            other_data=lf.other_data)  # fmt: skip
+    assert run_cli(["import-labelme", resaved, clip], capsys)[0] == 0
+    back = load_annotation(clip / "annotation.json")
+    want = {"description": "curb hidden by a parked car", "group_id": 3, "flags": {"occluded": True}}
+    assert {k: back.elements[0].attributes[k] for k in want} == want
+    assert not set(want) & set(back.elements[1].attributes)
+    assert run_cli(["export", clip, "--format", "labelme", "--out", tmp_path / "o2"], capsys)[0] == 0
+    again = json.loads((tmp_path / "o2" / "clipA" / "labelme.json").read_text())["shapes"][0]
+    assert {k: again[k] for k in want} == want and not set(want) & set(again["bddmap"]["attributes"])
+    # a field emptied in LabelMe removes it
+    shapes[0].update(description="", group_id=None, flags={})
+    lf.save(str(resaved), shapes=shapes, image_path=lf.image_path, image_height=grid.height, image_width=grid.width,
+            other_data=lf.other_data)  # fmt: skip
+    assert run_cli(["import-labelme", resaved, clip, "--overwrite"], capsys)[0] == 0
+    assert not set(want) & set(load_annotation(clip / "annotation.json").elements[0].attributes)
 
 
 def test_import_labelme_new_shapes_and_errors(tmp_path, capsys):

@@ -43,6 +43,20 @@ IMAGE = "pixelmap.png"
 LABELME_FROM_PIXELMAP = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
 
 
+
+#: LabelMe's per-shape fields a reviewer can fill in (the shape's dialog: group id, description, flags):
+#: carried in the element's ``attributes`` under the same names, and put back there on export
+LABELME_FIELDS = ("description", "group_id", "flags")
+
+
+def _labelme_field_ok(key: str, value) -> bool:
+    """An attribute that fits LabelMe's field of that name (others stay in ``bddmap.attributes``)."""
+    if key == "description":
+        return isinstance(value, str)
+    if key == "group_id":
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, dict) and all(isinstance(v, bool) for v in value.values())
+
 def labelme_from_world(grid: PixelmapGrid) -> np.ndarray:
     return LABELME_FROM_PIXELMAP @ grid.pixelmap_from_world()
 
@@ -61,19 +75,21 @@ def to_labelme(ann: Annotation, grid: PixelmapGrid, image_path: str = IMAGE) -> 
             pts, kind = np.asarray(g.exterior.coords)[:-1], "polygon"
         else:
             pts, kind = np.asarray(g.coords), "linestrip"
+        attrs = dict(e.attributes)
+        own = {k: attrs.pop(k) for k in LABELME_FIELDS if _labelme_field_ok(k, attrs.get(k))}  # edited in LabelMe
         shapes.append(
             {
                 "label": e.cls,
                 "points": transform_points(T, pts).tolist(),
-                "group_id": None,
-                "description": "",
+                "group_id": own.get("group_id"),
+                "description": own.get("description", ""),
                 "shape_type": kind,
-                "flags": {},
+                "flags": dict(own.get("flags") or {}),
                 "mask": None,
                 "bddmap": {
                     "id": e.id,
                     "class_id": e.class_id,
-                    "attributes": dict(e.attributes),
+                    "attributes": attrs,
                     "confidence": float(e.confidence),
                 },
             }
@@ -162,12 +178,18 @@ def from_labelme(
         if eid in seen:
             raise InputError(f"{where}.bddmap.id: duplicate element id {eid!r}", path)
         seen.add(eid)
+        attrs = dict(b.get("attributes") or {})
+        for k in LABELME_FIELDS:  # what the reviewer wrote in LabelMe's own fields wins; cleared ones go
+            attrs.pop(k, None)
+            v = s.get(k)
+            if v not in (None, "", {}):
+                attrs[k] = v
         elements.append(
             Element(
                 id=eid,
                 cls=cls,
                 geometry=geom,
-                attributes=dict(b.get("attributes") or {}),
+                attributes=attrs,
                 confidence=float(b.get("confidence", 1.0)),
             )
         )
