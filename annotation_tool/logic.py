@@ -290,10 +290,12 @@ def fresh_duplicate_ids(doc: dict) -> dict:
     """A copy of ``doc`` where shapes repeating an earlier shape's ``bddmap.id`` (a shape
     duplicated or copy-pasted in LabelMe carries its original's data) lose the id, so
     they become new elements."""
+    if not isinstance(doc.get("shapes"), list):  # left to the schema to report (never read as "no shapes")
+        return doc
     doc = dict(doc)
     seen: set[str] = set()
     shapes = []
-    for s in doc.get("shapes") or []:
+    for s in doc["shapes"]:
         b = s.get("bddmap") if isinstance(s, dict) else None
         if isinstance(b, dict) and "id" in b:
             if b["id"] in seen:
@@ -346,6 +348,7 @@ class ReviewSession:
     # that finds it changed on disk (a hand edit, ``bddmap import-labelme``) says so
     annotation_seen: dict | None = None
     backups: list[Path] = field(default_factory=list)  # annotation.json versions this review set aside
+    draft_problem: str | None = None  # why review/labelme.json was set aside unread (it does not convert)
 
     @property
     def labelme_path(self) -> Path:
@@ -423,6 +426,7 @@ def open_review(clip_dir, max_side: int = DEFAULT_MAX_SIDE, max_pixels: int = DE
 
     ann, opened_from = base, base_name
     reuse_draft = recovered = False
+    draft_problem = None
     if paths.labelme.is_file():
         draft, draft_ann, problem = None, None, None
         try:
@@ -453,8 +457,9 @@ def open_review(clip_dir, max_side: int = DEFAULT_MAX_SIDE, max_pixels: int = DE
             kept = backup(paths.labelme, paths.history, "labelme")
             why = problem or "annotation.json is newer"
             notes.append(f"set aside review/labelme.json ({why}); kept as {kept.relative_to(clip.root)}")
+            draft_problem = None if problem is None else f"{problem}; kept as {kept.relative_to(clip.root)}"
     session = ReviewSession(paths, pm.clip_id, pm.geo_origin, view, image, opened_from, notes, recovered,
-                            _fingerprint(paths.annotation))
+                            _fingerprint(paths.annotation), draft_problem=draft_problem)
     if not reuse_draft:
         write_draft(session, _labelme_document(ann, view, image, paths.review_dir, opened_from))
     return session

@@ -83,6 +83,24 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"bddmap {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Exception as e:  # never a traceback without --debug: one line, the file when there is one
+        if debug:
+            raise
+        print(f"bddmap {args.command}: error: {describe_unexpected(e)}", file=sys.stderr)
+        return 1
+
+
+def describe_unexpected(e: BaseException) -> str:
+    """One line for an error that is not a ``BddmapError``: the file system's (with its path), out of
+    memory, or a bug (its type and message, and how to see the traceback)."""
+    if isinstance(e, OSError):
+        where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f)
+        return f"{where}: {e.strerror or e}" if where else f"{e.strerror or e}"
+    if isinstance(e, MemoryError):
+        return (f"out of memory ({e or 'allocation failed'}); a coarser --resolution or a smaller input "
+                "needs less")
+    text = " ".join(str(e).split())
+    return f"internal error: {type(e).__name__}: {text[:300]} (rerun with --debug for the traceback)"
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -346,6 +346,10 @@ def build_dataset(videos_dir, info_dir, out, workers: int | None = None, limit: 
     from .progress import progress
 
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError("--out must be a dataset folder, found a file", out)
+    if not (0.0 <= val_fraction < 1.0):
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
     pairs = pair_clips(videos_dir, info_dir)
     if limit is not None:
         pairs = pairs[: int(limit)]

@@ -39,15 +39,21 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     writers that choose the format by extension (OpenCV, PyAV) work.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     suffix = path.suffix if suffix is None else suffix
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{suffix}", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{suffix}", dir=path.parent)
+    except OSError as e:  # a read-only or full disk, a file where a folder should be: the target named
+        raise InputError(f"cannot write here: {e.strerror or e}", path) from None
     os.close(fd)
     tmp_path = Path(tmp)
     os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs get the usual mode
     try:
         yield tmp_path
-        os.replace(tmp_path, path)
+        try:
+            os.replace(tmp_path, path)
+        except IsADirectoryError:
+            raise InputError("cannot write: a folder is in the way", path) from None
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
@@ -141,6 +147,8 @@ def read_json(path: str | os.PathLike, what: str = "JSON file", allow_nan: bool 
         return json.loads(text) if allow_nan else json.loads(text, parse_constant=_reject_constant)
     except ValueError as e:
         raise InputError(f"malformed {what}: {e}", path) from None
+    except RecursionError:
+        raise InputError(f"malformed {what}: nested too deeply", path) from None
 
 
 def _reject_constant(name: str):

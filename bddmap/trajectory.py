@@ -3,7 +3,9 @@
 Method (decisions recorded here and in ``data_spec/rejections.md``):
 
 1. **Clean the fixes** (``clean_fixes``).  Invalid fixes (NaN, out of range,
-   (0, 0), negative accuracy) are dropped.  Timestamps are repaired: fixes are
+   (0, 0), negative accuracy) are dropped; a reported speed above
+   ``max_implied_speed_mps`` (or negative) counts as unknown, and accuracies are
+   capped at ``MAX_ACCURACY_M``.  Timestamps are repaired: fixes are
    sorted by time (a step back of at most ``reorder_tolerance_s`` is a tiny
    reordering; a larger one is a backward jump and that fix is dropped), exact
    duplicates are dropped, fixes sharing a timestamp with a different position
@@ -152,6 +154,10 @@ class CleanFixes:
         return CleanFixes(**{k: getattr(self, k)[mask] for k in keys}, stats=self.stats)
 
 
+#: reported accuracies are capped here (m): a fix this vague carries no position information
+MAX_ACCURACY_M = 1.0e4
+
+
 def clean_fixes(info: BddInfo, config: TrajectoryConfig = TrajectoryConfig()) -> CleanFixes:
     """Valid, time-ordered fixes of ``info`` (see the module docstring, step 1)."""
     t, lat, lon = info.t_ms, info.lat, info.lon
@@ -215,7 +221,13 @@ def clean_fixes(info: BddInfo, config: TrajectoryConfig = TrajectoryConfig()) ->
     repeated_record = stale & same_velocity
     speed[repeated_record] = np.nan
     course[repeated_record] = np.nan
+    # a reported speed no car drives (or negative) is unknown, not a measurement; an accuracy beyond
+    # MAX_ACCURACY_M means as little as that (and keeps the smoother's variances finite)
+    bad_speed = np.isfinite(speed) & ((speed < 0) | (speed > config.max_implied_speed_mps))
+    speed[bad_speed] = np.nan
+    acc = np.where(np.isfinite(acc) & (acc > MAX_ACCURACY_M), MAX_ACCURACY_M, acc)
     stats.update(
+        n_bad_speed=int(bad_speed.sum()),
         n_duplicates=n_dup,
         n_reordered=n_reordered,
         n_backward=n_backward,

@@ -36,3 +36,42 @@ def test_console_script_runs():
     # every registered command that exists has a one-line help
     listed = [name for name, _ in COMMANDS if f"    {name}" in r.stdout]
     assert "synth" in listed
+
+
+@pytest.mark.parametrize("argv", [
+    ["build-pixelmap", "v.mov", "--resolution", "0.0001"],
+    ["build-pixelmap", "v.mov", "--resolution", "1000"],
+    ["export", "c", "--format", "masks", "--out", "o", "--scene-resolution", "0.0001"],
+    ["build-dataset", "v", "i", "--out", "d", "--val-fraction", "nan"],
+    ["build-dataset", "v", "i", "--out", "d", "--val-fraction", "2"],
+    ["build-dataset", "v", "i", "--out", "d", "--val-fraction", "-1"],
+])
+def test_absurd_option_values_are_usage_errors(argv, capsys):
+    """Values that would allocate terabytes, or split nonsense, stop at the command line (exit 2)."""
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "Traceback" not in err and argv[-2] in err
+
+
+def test_errors_outside_bddmap_are_one_line(tmp_path, capsys):
+    """A file system error is one line naming the path (no traceback); so is a JSON nested beyond
+    Python's recursion limit."""
+    from bddmap.cli import describe_unexpected
+    from bddmap.io import read_json
+
+    msg = describe_unexpected(PermissionError(13, "Permission denied", str(tmp_path / "x.json")))
+    assert msg == f"{tmp_path / 'x.json'}: Permission denied"
+    assert "out of memory" in describe_unexpected(MemoryError("Unable to allocate 53.1 GiB"))
+    # a real one: a dataset --out that is a file
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    (tmp_path / "v").mkdir()
+    (tmp_path / "v" / "a.mov").write_bytes(b"")
+    assert main(["build-dataset", str(tmp_path / "v"), str(tmp_path), "--out", str(afile), "--quiet"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "Traceback" not in err and str(afile) in err
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100000 + "]" * 100000)
+    with pytest.raises(Exception, match="nested too deeply"):
+        read_json(deep)

@@ -240,6 +240,21 @@ def test_cli_nan_and_timestamp_quirks(tmp_path, videos, capsys):
     _one_line_error(capsys, "rejected (bad_timestamps)")
 
 
+def test_cli_absurd_speed_and_accuracy_fixes(tmp_path, videos, capsys):
+    """One fix reporting a speed no car drives, or an absurd accuracy: that value counts as unknown /
+    capped, the clip keeps its true length (20 s at 10 m/s = 200 m), no traceback, no overflow."""
+    video = tmp_path / "v.mov"
+    shutil.copy(videos[20], video)
+    for speed, acc in ((200.0, 5.0), (1e6, 5.0), (1e308, 5.0), (10.0, 1e308), (-3.0, 5.0)):
+        locs = drive()
+        locs[2] = dict(locs[2], speed=speed, accuracy=acc)
+        info = info_file(tmp_path / "s.json", locs)
+        assert main(["trajectory", str(video), "--info", str(info), "-q", "--force"]) == 0, capsys.readouterr().err
+        rep = ClipDir(tmp_path / "v").load_json("trajectory")["report"]
+        assert rep["n_bad_speed"] == int(speed > 50), (speed, acc)  # a negative speed is unknown already (BDD: -1)
+        assert rep["max_speed_mps"] < 11.0 and 180 < rep["distance_travelled_m"] < 215, (speed, acc, rep)
+
+
 def test_cli_video_problems(tmp_path, videos, bdd_info_dir, capsys):
     info = bdd_info_dir / f"{BDD_MOVING}.json"
     data = videos[40].read_bytes()

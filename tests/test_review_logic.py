@@ -394,5 +394,18 @@ def test_cli_prepare_only_and_convert(clip, capsys):
     assert "labelme.json" in capsys.readouterr().out
     assert cli_main(["review", str(clip), "--convert"]) == 0
     assert load_annotation(clip / "annotation.json").source == "review"
+    # a draft that does not convert (here: no 'shapes') is refused and set aside; annotation.json stays
+    before = (clip / "annotation.json").read_bytes()
+    for broken in ("", "{}", '{"version": "5.4.1", "flags": {}}'):
+        draft = json.loads((clip / "review" / "labelme.json").read_text()) if broken == "" else None
+        if draft is not None:
+            del draft["shapes"]
+            broken = json.dumps(draft)
+        (clip / "review" / "labelme.json").write_text(broken)
+        capsys.readouterr()
+        assert cli_main(["review", str(clip), "--convert"]) == 1
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and "does not convert" in err and "annotation.json unchanged" in err, err
+        assert (clip / "annotation.json").read_bytes() == before
     assert cli_main(["review", str(clip / "missing")]) == 1
     assert "clip folder not found" in capsys.readouterr().err

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from ..dataset import build_dataset
-from .common import add_force, add_quiet, positive_int
+from .common import add_force, add_quiet, fraction, positive_int
 
 HELP = "run the pipeline over many clips (process pool or Ray, resumable) with a rejection report, splits and statistics"
 
@@ -29,7 +29,7 @@ def add_arguments(p) -> None:
                         "that is stopped at the end")
     p.add_argument("--limit", type=positive_int, metavar="K", help="only the first K clips (by id)")
     p.add_argument("--attributes", type=Path, metavar="FILE", help="BDD100K labels JSON with weather/scene/timeofday attributes")
-    p.add_argument("--val-fraction", type=float, default=46 / 446,
+    p.add_argument("--val-fraction", type=fraction, default=46 / 446,
                    help="share of scenes in val (default 46/446, as the paper); when DATASET/splits.json exists, "
                         "its scenes keep their split and this is the share of the new scenes (0: all to train)")
     p.add_argument("--resplit", action="store_true",

@@ -7,7 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from ..pipeline import PipelineConfig, process_clip
-from .common import add_force, add_quiet, positive_float
+from .common import add_force, add_quiet, map_resolution, positive_float
 
 HELP = "trajectory -> calibration -> IPM ground-plane pixel map (+ source-frame raster) -> pre-annotations"
 
@@ -16,7 +16,7 @@ def add_arguments(p) -> None:
     p.add_argument("video", type=Path, metavar="CLIP.mov", help="the clip's video")
     p.add_argument("--info", type=Path, help="its info JSON (default: found beside the video or in an info/ folder)")
     p.add_argument("--out", type=Path, metavar="DIR", help="clip folder (default: ../clips/<id>/ for a video in videos/, else <video folder>/<id>/)")
-    p.add_argument("--resolution", type=positive_float, default=0.05, metavar="M_PER_PX", help="pixel-map resolution (default 0.05 m/px)")
+    p.add_argument("--resolution", type=map_resolution, default=0.05, metavar="M_PER_PX", help="pixel-map resolution (default 0.05 m/px)")
     p.add_argument("--max-range", type=positive_float, default=22.0, metavar="M", help="use the ground up to this far ahead (default 22 m)")
     p.add_argument("--focal", type=positive_float, metavar="PX", help="focal length in pixels (default 700 x width / 1280)")
     p.add_argument("--lanes", type=Path, metavar="FILE", help="lane lines per frame from another detector (data_spec/lanes.md)")

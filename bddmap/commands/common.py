@@ -48,3 +48,24 @@ def positive_int(text: str) -> int:
     if v < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, got {text!r}")
     return v
+
+
+def fraction(text: str) -> float:
+    """A share in [0, 1) (argparse type)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= v < 1.0:  # NaN fails too
+        raise argparse.ArgumentTypeError(f"must be at least 0 and below 1, got {text!r}")
+    return v
+
+
+def map_resolution(text: str) -> float:
+    """Metres per map pixel / cell (argparse type): 5 mm to 1 m.  Finer than 5 mm is no detail an
+    IPM of a dashcam frame has, and a 30 m footprint alone would be 6000 x 6000 px and more;
+    coarser than 1 m leaves a lane line less than a pixel."""
+    v = positive_float(text)
+    if not 0.005 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be between 0.005 and 1 m per pixel, got {text!r}")
+    return v

@@ -9,7 +9,7 @@ from ..export.nuscenes import MAP_NAMES, NuscenesConfig
 from ..geometry import BevGrid
 from ..progress import progress
 from ..rasterize import RasterStyle
-from .common import add_quiet, positive_float
+from .common import add_quiet, map_resolution
 
 HELP = "export clips as bddmap, nuscenes, labelme, geojson or masks (data_spec/formats.md)"
 
@@ -41,7 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="crossings as outline (default), two longest edges, or filled")
     g.add_argument("--labels", choices=("onehot", "multilabel"), default="onehot",
                    help="onehot = HDMapNet overlap filter (default); multilabel = classes drawn independently")
-    g.add_argument("--scene-resolution", type=positive_float, default=0.15, help="m per scene cell (default 0.15)")
+    g.add_argument("--scene-resolution", type=map_resolution, default=0.15, help="m per scene cell (default 0.15)")
     g.add_argument("--frame-step", type=_positive_int, default=1, help="per-frame masks of every n-th frame")
     add_quiet(p)
 

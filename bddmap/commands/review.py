@@ -55,6 +55,9 @@ def run(args) -> int:
                 print(f"{session.clip_id}: {session.opened_from} -> {session.labelme_path} (open it with: labelme "
                       f"{session.labelme_path})")
             return 0
+        if session.draft_problem:  # nothing of the reviewer's to convert: say so, do not report "unchanged"
+            raise BddmapError(f"review/labelme.json does not convert ({session.draft_problem}); "
+                              f"annotation.json unchanged")
         res = save_review(session)
         if not res.ok:
             raise BddmapError(res.error)
