@@ -106,8 +106,9 @@ def test_unreadable_files(tmp_path):
     with np.load(path) as z:  # an object array needs pickles: refused
         arrays = {k: z[k] for k in z.files}
     np.savez(path, **{**arrays, "meta": np.array([{"format": "x"}], dtype=object)})
-    with pytest.raises(InputError, match="not a readable BEV predictions file"):
+    with pytest.raises(InputError, match="not a readable BEV predictions file") as e:
         read_predictions(path)
+    assert "pickled (object) arrays, which bddmap never loads" in str(e.value) and "allow_pickle" not in str(e.value)
     np.savez(path, **{k: v for k, v in arrays.items() if k != "meta"})
     with pytest.raises(InputError, match="missing arrays meta"):
         read_predictions(path)

@@ -372,6 +372,16 @@ def test_export_into_the_clip_folder_itself_is_refused(tmp_path, capsys):
     assert run_cli(["export", clips / "clipA", "--format", "bddmap", "--out", tmp_path / "o"], capsys)[0] == 0
 
 
+def test_annotation_of_another_clip_is_refused(tmp_path, capsys):
+    """annotation.json naming another clip than its folder's clip.json: refused, nothing exported."""
+    clip = tmp_path / "c"
+    make_clip(clip, review=True)
+    write_json(clip / "clip.json", {"clip_id": "clipB"})
+    code, _, err = run_cli(["export", clip, "--format", "geojson", "--out", tmp_path / "o"], capsys)
+    assert code == 1 and "clipB" in err and "$.clip_id" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
 def test_all_clips_checked_before_anything_is_written(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
     make_clip(a, "clipA")

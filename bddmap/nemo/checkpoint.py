@@ -47,6 +47,9 @@ def _digest(fmt: str, config: str, meta: str, state: dict) -> str:
 
 
 def _one_line(e: BaseException) -> str:
+    """The loader's complaint in one line, without torch's advice to load unsafely (bddmap never does)."""
+    if "weights only load failed" in str(e).lower() or "weights_only" in str(e):
+        return "the weights-only loader refused it: it holds more than tensors and plain data"
     s = str(e).strip().splitlines()
     return (s[0] if s else type(e).__name__)[:200]
 

@@ -185,7 +185,9 @@ def read_predictions(path: str | os.PathLike, check_name: bool = True) -> BevPre
     except InputError:
         raise
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        raise InputError(f"not a readable BEV predictions file (.npz): {str(e).splitlines()[0][:160]}", path) from None
+        why = ("it holds pickled (object) arrays, which bddmap never loads" if "pickle" in str(e)
+               else (str(e).splitlines() or [type(e).__name__])[0][:160])
+        raise InputError(f"not a readable BEV predictions file (.npz): {why}", path) from None
     meta = _meta_from(arrays["meta"], path)
     _validate(path, arrays, meta, check_name)
     g = meta["bev_grid"]
