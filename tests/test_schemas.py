@@ -43,6 +43,10 @@ def test_annotation_schema_accepts_and_rejects():
     bad["elements"][0]["class_id"] = 1
     with pytest.raises(InputError):  # a crossing must be a polygon
         schemas.validate("annotation", bad)
+    bad = _ann()
+    bad["elements"][0]["geometry"]["coordinates"][0] = [1e12, 0.0]  # a broken file, not a place on a drive
+    with pytest.raises(InputError, match=r"\$\.elements\[0\]\.geometry"):
+        schemas.validate("annotation", bad, "x.json")
 
 
 def test_validate_file_skips_only_an_unchanged_file(tmp_path, monkeypatch):
