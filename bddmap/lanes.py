@@ -612,6 +612,10 @@ def load_lanes(path, image_size=None) -> dict[int, FrameLanes]:
         for ln in fr["lines"]:
             p = np.asarray(ln["points"], float) * [sx, sy]
             lines.append(LaneLine(points=p, confidence=float(ln.get("confidence", 1.0)), type=ln.get("type"), side=ln.get("side")))
+        for side in ("left", "right"):  # the ego lane has one line on each side
+            if sum(ln.side == side for ln in lines) > 1:
+                raise InputError(f"frame {idx}: more than one line has side {side!r} (the ego lane's "
+                                 "left and right lines, one each)", path)
         conf = fr.get("confidence")
         f0 = FrameLanes(index=idx, lines=tuple(lines), confidence=1.0)
         if conf is None:

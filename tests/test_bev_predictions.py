@@ -142,5 +142,6 @@ def test_predict_scene_and_ground_truth(nemo_dataset, tmp_path):
     assert ground_truth_path(tmp_path / "pred", cid, nemo_dataset) == nemo_dataset / "clips" / cid / "annotation.json"
     (tmp_path / "pred" / f"{cid}.annotation.json").write_text("{}")
     assert ground_truth_path(tmp_path / "pred", cid, nemo_dataset) == tmp_path / "pred" / f"{cid}.annotation.json"
-    with pytest.raises(InputError, match="no ground truth"):
+    with pytest.raises(InputError, match="no ground truth") as e:
         ground_truth_path(tmp_path / "pred", "nope", nemo_dataset)
+    assert e.value.path == str(nemo_dataset / "clips" / "nope" / "annotation.json")  # the file the dataset lacks

@@ -45,6 +45,9 @@ def test_console_script_runs():
     ["build-dataset", "v", "i", "--out", "d", "--val-fraction", "nan"],
     ["build-dataset", "v", "i", "--out", "d", "--val-fraction", "2"],
     ["build-dataset", "v", "i", "--out", "d", "--val-fraction", "-1"],
+    ["calibrate", "v.mov", "--height", "1e300"],
+    ["calibrate", "v.mov", "--lane-width", "0.01"],
+    ["calibrate", "v.mov", "--focal", "1e9"],
 ])
 def test_absurd_option_values_are_usage_errors(argv, capsys):
     """Values that would allocate terabytes, or split nonsense, stop at the command line (exit 2)."""

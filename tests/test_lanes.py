@@ -125,3 +125,9 @@ def test_lanes_json_errors_name_the_file(tmp_path):
     p.write_text(json.dumps(lanes_to_json([FrameLanes(1)], (1000, 1000), "x")))
     with pytest.raises(InputError, match="aspect ratio"):
         load_lanes(p, (1280, 720))
+    two_left = {"format": "bddmap.lanes", "format_version": 1, "image_size": [1280, 720],
+                "frames": [{"index": 3, "lines": [{"points": [[100, 700], [600, 400]], "side": "left"},
+                                                  {"points": [[1100, 700], [700, 400]], "side": "left"}]}]}
+    p.write_text(json.dumps(two_left))
+    with pytest.raises(InputError, match="frame 3: more than one line has side 'left'"):
+        load_lanes(p)

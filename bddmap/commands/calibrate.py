@@ -10,7 +10,7 @@ from ..errors import RejectedClip
 from ..ingest import ingest
 from ..motion_height import MotionHeightConfig
 from ..trajectory import run_stage as run_trajectory
-from .common import add_force, add_quiet, positive_float
+from .common import add_force, add_quiet, bounded_float
 
 HELP = "estimate the camera of a clip (K, mount yaw/pitch, height) from its ego-lane lines on straight road"
 
@@ -19,10 +19,10 @@ def add_arguments(p) -> None:
     p.add_argument("video", type=Path, metavar="CLIP.mov", help="the clip's video")
     p.add_argument("--info", type=Path, help="its info JSON (default: found beside the video or in an info/ folder)")
     p.add_argument("--out", type=Path, metavar="DIR", help="clip folder (default: as for `bddmap trajectory`)")
-    p.add_argument("--focal", type=positive_float, metavar="PX", help="focal length in pixels (default 700 x width / 1280)")
-    p.add_argument("--lane-width", type=positive_float, default=3.6, metavar="M",
+    p.add_argument("--focal", type=bounded_float(50.0, 20000.0, "px"), metavar="PX", help="focal length in pixels (default 700 x width / 1280)")
+    p.add_argument("--lane-width", type=bounded_float(1.5, 8.0, "m"), default=3.6, metavar="M",
                    help="width of the ego lane that fixes the camera height (default 3.6 m)")
-    p.add_argument("--height", type=positive_float, metavar="M", help="camera height above the ground, if known (overrides --lane-width)")
+    p.add_argument("--height", type=bounded_float(0.2, 6.0, "m"), metavar="M", help="camera height above the ground, if known (overrides --lane-width)")
     p.add_argument("--no-motion-height", action="store_true",
                    help="take the height from the lane-width prior only, not from the road's motion against the GPS speed")
     p.add_argument("--lanes", type=Path, metavar="FILE",

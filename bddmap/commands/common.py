@@ -69,3 +69,15 @@ def map_resolution(text: str) -> float:
     if not 0.005 <= v <= 1.0:
         raise argparse.ArgumentTypeError(f"must be between 0.005 and 1 m per pixel, got {text!r}")
     return v
+
+
+def bounded_float(lo: float, hi: float, unit: str):
+    """An argparse type: a number in [lo, hi] (what the quantity can physically be)."""
+
+    def parse(text: str) -> float:
+        v = positive_float(text)
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be between {lo:g} and {hi:g} {unit}, got {text!r}")
+        return v
+
+    return parse

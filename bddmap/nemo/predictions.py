@@ -93,9 +93,11 @@ def ground_truth_path(pred_dir: str | os.PathLike | None, clip_id: str, dataset:
         p = Path(dataset) / "clips" / clip_id / "annotation.json"
         if p.is_file():
             return p
-    where = Path(pred_dir or dataset or ".")
-    raise InputError(f"no ground truth for scene {clip_id} ({clip_id}.annotation.json or the clip folder's "
-                     "annotation.json)", where)
+    # name the file the dataset is missing (its clip's annotation.json), else the predictions' one
+    where = (Path(dataset) / "clips" / clip_id / "annotation.json" if dataset is not None
+             else Path(pred_dir or ".") / f"{clip_id}.annotation.json")
+    raise InputError(f"no ground truth for scene {clip_id} (not found, nor {clip_id}.annotation.json beside "
+                     "the predictions)", where)
 
 
 # --------------------------------------------------------------------------- validation
