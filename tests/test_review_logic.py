@@ -382,6 +382,13 @@ def test_open_review_errors(tmp_path, clip):
 
     with pytest.raises(InputError, match="clip folder not found"):
         L.open_review(tmp_path / "nope")
+    png = clip / "pixelmap.png"
+    whole = png.read_bytes()
+    png.write_bytes(whole[: len(whole) // 2])  # an interrupted copy
+    with pytest.raises(InputError, match="truncated") as e:
+        L.open_review(clip)
+    assert e.value.path == str(png)
+    png.write_bytes(whole)
     (clip / "pixelmap.json").unlink()
     with pytest.raises(InputError, match="pixelmap.json"):
         L.open_review(clip)

@@ -58,16 +58,22 @@ def load_clip_annotation(clip: ClipDir, source: str = "auto") -> tuple[Annotatio
 
 
 def png_size(path: Path) -> tuple[int, int]:
-    """(width, height) from a PNG header, without decoding the image."""
+    """(width, height) from a PNG header, without decoding the image; a file cut short (no IEND
+    chunk at its end: an interrupted copy) is refused too."""
     try:
         with open(path, "rb") as f:
             head = f.read(24)
+            f.seek(0, 2)
+            f.seek(max(0, f.tell() - 12))
+            tail = f.read(12)
     except FileNotFoundError:
         raise InputError("pixel map image not found", path) from None
     except OSError as e:
         raise InputError(f"cannot read pixel map image: {e.strerror}", path) from None
     if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
         raise InputError("not a PNG file", path)
+    if tail[4:8] != b"IEND":
+        raise InputError("PNG file is truncated (no IEND chunk at its end)", path)
     w, h = struct.unpack(">II", head[16:24])
     return int(w), int(h)
 
