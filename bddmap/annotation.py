@@ -142,6 +142,27 @@ def save_annotation(path, ann: Annotation, record: dict | None = None):
     return write_json(path, obj)
 
 
+#: metres from the geo origin beyond which a vertex is a broken file, not a place on a drive (the schema's bound)
+MAX_EXTENT_M = 1.0e6
+
+
+def _check_extent(obj, path) -> None:
+    """One clear line for a vertex beyond ``MAX_EXTENT_M`` (the schema would report the whole geometry)."""
+    from .errors import InputError
+
+    els = obj.get("elements") if isinstance(obj, dict) else None
+    for i, e in enumerate(els if isinstance(els, list) else []):
+        g = e.get("geometry") if isinstance(e, dict) else None
+        c = g.get("coordinates") if isinstance(g, dict) else None
+        stack = [(c, f"$.elements[{i}].geometry.coordinates")]
+        while stack:
+            v, where = stack.pop()
+            if isinstance(v, list):
+                stack += [(x, f"{where}[{k}]") for k, x in enumerate(v)]
+            elif isinstance(v, (int, float)) and not isinstance(v, bool) and not abs(v) <= MAX_EXTENT_M:
+                raise InputError(f"{where}: {v:g} m from the geo origin (more than {MAX_EXTENT_M / 1000:g} km)", path)
+
+
 def load_annotation(path) -> Annotation:
     """Read and validate an annotation file (one clear error on any problem)."""
     from .errors import InputError
@@ -149,6 +170,7 @@ def load_annotation(path) -> Annotation:
     from .schemas import validate
 
     obj = read_json(path, what="annotation file")
+    _check_extent(obj, path)
     validate("annotation", obj, path)
     try:
         return Annotation.from_json(obj)

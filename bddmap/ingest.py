@@ -108,6 +108,8 @@ def check_clip_folder(clip: ClipDir, clip_id: str) -> None:
         raise InputError("clip folder expected, found a file", root)
     if not root.is_dir():
         return
+    if clip.path("clip").is_dir():
+        raise InputError("clip.json is a folder, not a file", clip.path("clip"))
     if clip.exists("clip"):
         try:
             other = read_json(clip.path("clip"), what="clip.json").get("clip_id")

@@ -1,3 +1,5 @@
+import json
+
 import pytest
 from shapely.geometry import LineString, Polygon
 
@@ -20,6 +22,15 @@ def test_round_trip(tmp_path):
     assert back.clip_id == "clip" and [e.cls for e in back.elements] == ["divider", "ped_crossing", "boundary"]
     assert back.elements[1].geometry.equals(els[1].geometry)
     assert back.elements[0].attributes == {"style": "dashed"}
+    # a byte-order mark (a Windows editor) is read past; a vertex 1e12 m away is one short, exact line
+    p.write_bytes(b"\xef\xbb\xbf" + p.read_bytes())
+    assert [e.cls for e in load_annotation(p).elements] == ["divider", "ped_crossing", "boundary"]
+    obj = json.loads(p.read_text(encoding="utf-8-sig"))
+    obj["elements"][2]["geometry"]["coordinates"][1][0] = 1e12
+    p.write_text(json.dumps(obj))
+    with pytest.raises(InputError, match=r"\$\.elements\[2\]\.geometry\.coordinates\[1\]\[0\]: 1e\+12 m") as e:
+        load_annotation(p)
+    assert len(str(e.value)) < 200
 
 
 def test_load_invalid(tmp_path):

@@ -109,6 +109,9 @@ def test_unreadable_files(tmp_path):
     with pytest.raises(InputError, match="not a readable BEV predictions file") as e:
         read_predictions(path)
     assert "pickled (object) arrays, which bddmap never loads" in str(e.value) and "allow_pickle" not in str(e.value)
+    path.write_bytes(b"garbage!")
+    with pytest.raises(InputError, match=r"not a readable BEV predictions file \(\.npz\): not a zip archive"):
+        read_predictions(path)
     np.savez(path, **{k: v for k, v in arrays.items() if k != "meta"})
     with pytest.raises(InputError, match="missing arrays meta"):
         read_predictions(path)

@@ -155,6 +155,11 @@ def test_out_folder_of_somebody_else_or_another_clip_is_refused(bdd_set, tmp_pat
     assert main(["trajectory", str(stationary), "--out", str(clip), "-q"]) == 1
     _one_line_error(capsys, f"holds clip {BDD_MOVING}, not {BDD_STATIONARY}", str(clip))
     assert (clip / "clip.json").read_bytes() == manifest
+    # clip.json a folder
+    odd = tmp_path / "odd"
+    (odd / "clip.json").mkdir(parents=True)
+    assert main(["trajectory", str(moving), "--out", str(odd), "-q"]) == 1
+    _one_line_error(capsys, "clip.json is a folder")
     # an empty folder, and the clip's own folder again, are fine
     (tmp_path / "empty").mkdir()
     assert main(["trajectory", str(moving), "--out", str(tmp_path / "empty"), "-q"]) == 0

@@ -117,7 +117,7 @@ def test_wrong_stage_or_config_fails_cleanly(ds, tiny_frontend, tmp_path, capsys
     rc = main(["train", str(ds), "--stage", "fusion", "--epochs", "1", "--quiet", "--frontend", str(notes),
                "--out", str(tmp_path / "y.pt")])
     err = capsys.readouterr().err.strip()
-    assert rc == 1 and "not a readable frontend checkpoint" in err and "weights_only" not in err, err
+    assert rc == 1 and "not a readable frontend checkpoint (not a PyTorch zip archive)" in err, err
     # a damaged frontend checkpoint
     bad = tmp_path / "bad.pt"
     bad.write_bytes(tiny_frontend.checkpoint.read_bytes()[:300])

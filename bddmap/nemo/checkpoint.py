@@ -79,7 +79,10 @@ def read_verified(path: Path, fmt: str, what: str, config_cls, not_found: str = 
             warnings.simplefilter("ignore")
             blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # zip errors, unpickling refusals, truncation...
-        raise InputError(f"not a readable {what} checkpoint ({_one_line(e)})", path) from None
+        with open(path, "rb") as f:
+            zipped = f.read(2) == b"PK"
+        why = _one_line(e) if zipped else "not a PyTorch zip archive"
+        raise InputError(f"not a readable {what} checkpoint ({why})", path) from None
     got = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
     if wrong and got in wrong:
         raise InputError(wrong[got], path)
