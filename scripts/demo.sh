@@ -5,7 +5,7 @@
 #   3. bddmap export, all five formats                                     -> demo/export/<format>/
 #   4. a tiny synthetic dataset, frontend + NeMO trained for a few seconds, and the benchmark
 #      (scripts/make_synth_dataset.py)                                     -> demo/bench/dataset/benchmark/
-# Idempotent: existing outputs are reused, up-to-date stages are skipped.
+# Idempotent: existing outputs are reused (exports included), up-to-date stages are skipped.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -20,7 +20,12 @@ id="$(basename "$video" .mov)"
 clip="$out/clips/$id"
 $bm build-pixelmap "$video" --quiet
 for fmt in bddmap nuscenes labelme geojson masks; do
-    $bm export "$clip" --format "$fmt" --out "$out/export/$fmt" --overwrite --quiet >/dev/null
+    # an existing export is kept (it may hold a hand edit, e.g. a LabelMe file): delete it to export again
+    if [ -d "$out/export/$fmt/$id" ]; then
+        echo "kept $out/export/$fmt/$id (delete it to export again)"
+    else
+        $bm export "$clip" --format "$fmt" --out "$out/export/$fmt" --quiet >/dev/null
+    fi
 done
 .venv/bin/python scripts/make_synth_dataset.py --out "$out/bench" --train 3 --val 1 --duration 11 --size 320x180 \
     --frontend-minutes 0.3 --fusion-minutes 0.3 --seed 2000 > "$out/bench.log" 2>&1 \
