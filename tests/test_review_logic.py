@@ -411,8 +411,10 @@ def test_cli_prepare_only_and_convert(clip, capsys):
         (clip / "review" / "labelme.json").write_text(broken)
         capsys.readouterr()
         assert cli_main(["review", str(clip), "--convert"]) == 1
-        err = capsys.readouterr().err.strip()
+        cap = capsys.readouterr()
+        err = cap.err.strip()
         assert "\n" not in err and "does not convert" in err and "annotation.json unchanged" in err, err
+        assert cap.out == ""
         assert (clip / "annotation.json").read_bytes() == before
     assert cli_main(["review", str(clip / "missing")]) == 1
     assert "clip folder not found" in capsys.readouterr().err

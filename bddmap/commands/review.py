@@ -47,6 +47,9 @@ def run(args) -> int:
     limits = {"max_side": args.max_side, "max_pixels": int(args.max_megapixels * 1e6)}
     if args.prepare_only or args.convert:
         session = open_review(args.clip_dir, **limits)
+        if args.convert and session.draft_problem:  # one line, on stderr (its note would say it twice)
+            raise BddmapError(f"review/labelme.json does not convert ({session.draft_problem}); "
+                              f"annotation.json unchanged")
         if not args.quiet:
             for note in session.notes:
                 print(f"{session.clip_id}: {note}")
@@ -55,9 +58,6 @@ def run(args) -> int:
                 print(f"{session.clip_id}: {session.opened_from} -> {session.labelme_path} (open it with: labelme "
                       f"{session.labelme_path})")
             return 0
-        if session.draft_problem:  # nothing of the reviewer's to convert: say so, do not report "unchanged"
-            raise BddmapError(f"review/labelme.json does not convert ({session.draft_problem}); "
-                              f"annotation.json unchanged")
         res = save_review(session)
         if not res.ok:
             raise BddmapError(res.error)
