@@ -2,7 +2,7 @@
 """Throughput of ``bddmap build-dataset`` with 1 and 2 workers, side by side.
 
 Generates N synthetic clips once (BDD layout: videos/ + info/), then builds the
-dataset from scratch, each in a fresh process: with --workers 1 (the default
+dataset from scratch, each in a fresh process: with --workers 1 (the single
 in-process run, whose pipeline already keeps both cores busy: decoding beside
 mapping), with --workers 1 restricted to one decoder and one OpenCV thread (how
 every pool worker runs), and with --workers 2; it prints clips per minute, the

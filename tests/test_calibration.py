@@ -151,6 +151,11 @@ def test_cli_calibrate_writes_a_valid_calibration_and_skips_when_up_to_date(road
     doc = json.loads((out / "calibration.json").read_text())
     assert doc["camera_height"] == 1.3 and doc["method"]["height_source"] == "user"
     assert doc["residuals"]["lane_width_m"] == pytest.approx(3.6 * 1.3 / TRUTH["camera_height"], rel=0.03)
+    # build-pixelmap takes the same camera options: with them the calibration stays as calibrate left it
+    before = (out / "calibration.json").read_bytes()
+    assert main(["build-pixelmap", str(video), "--info", str(info), "--out", str(out), "--quiet",
+                 "--height", "1.3", "--resolution", "0.1"]) == 0
+    assert "calibration skipped" in capsys.readouterr().out and (out / "calibration.json").read_bytes() == before
 
 
 def test_cli_rejects_a_clip_without_lane_lines(tmp_path, capsys):

@@ -154,7 +154,7 @@ def test_pose_noise_augmentation(ds, tiny_frontend, tmp_path, capsys):
         assert e.value.code == 2
     rc = main(["train", str(ds), "--stage", "frontend", "--pose-noise", "0.2", "--epochs", "1", "--quiet",
                "--out", str(tmp_path / "f.pt")])
-    assert rc == 1 and "belong to --stage fusion" in capsys.readouterr().err
+    assert rc == 2 and "belong to --stage fusion" in capsys.readouterr().err
 
 
 def test_cli_prior_and_learning_rate(ds, tiny_frontend, tmp_path, capsys):
@@ -170,7 +170,7 @@ def test_cli_prior_and_learning_rate(ds, tiny_frontend, tmp_path, capsys):
         load_fusion(out, expected=preset("cpu"))
     rc = main(["train", str(ds), "--stage", "frontend", "--prior", "none", "--epochs", "1", "--quiet",
                "--out", str(tmp_path / "f.pt")])
-    assert rc == 1 and "belong to --stage fusion" in capsys.readouterr().err
+    assert rc == 2 and "belong to --stage fusion" in capsys.readouterr().err
     for bad in (["--prior", "maxpool"], ["--lr", "0"], ["--lr", "-1e-3"]):
         with pytest.raises(SystemExit) as e:
             main(["train", str(ds), "--stage", "fusion", *bad])
@@ -210,4 +210,4 @@ def test_cli_frontend_augment(ds, tmp_path, capsys):
     capsys.readouterr()
     assert load_frontend(out, expected=frontend_preset("cpu"))[1]["augment"] is True
     rc = main(["train", str(ds), "--stage", "fusion", "--augment", "--epochs", "1", "--quiet", "--out", str(tmp_path / "f.pt")])
-    assert rc == 1 and "--augment belongs to --stage frontend" in capsys.readouterr().err
+    assert rc == 2 and "--augment belongs to --stage frontend" in capsys.readouterr().err

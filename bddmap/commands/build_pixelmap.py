@@ -7,7 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from ..pipeline import PipelineConfig, process_clip
-from .common import add_force, add_quiet, map_resolution, positive_float
+from .common import add_camera_options, add_force, add_quiet, camera_config, map_resolution, positive_float
 
 HELP = "trajectory -> calibration -> IPM ground-plane pixel map (+ source-frame raster) -> pre-annotations"
 
@@ -18,7 +18,7 @@ def add_arguments(p) -> None:
     p.add_argument("--out", type=Path, metavar="DIR", help="clip folder (default: ../clips/<id>/ for a video in videos/, else <video folder>/<id>/)")
     p.add_argument("--resolution", type=map_resolution, default=0.05, metavar="M_PER_PX", help="pixel-map resolution (default 0.05 m/px)")
     p.add_argument("--max-range", type=positive_float, default=22.0, metavar="M", help="use the ground up to this far ahead (default 22 m)")
-    p.add_argument("--focal", type=positive_float, metavar="PX", help="focal length in pixels (default 700 x width / 1280)")
+    add_camera_options(p)
     p.add_argument("--lanes", type=Path, metavar="FILE", help="lane lines per frame from another detector (data_spec/lanes.md)")
     p.add_argument("--refine", action="store_true",
                    help="refine the poses by registering frames against each other (bddmap/refine.py, data_spec/refine.md; off by default)")
@@ -30,7 +30,7 @@ def run(args) -> int:
     cfg = PipelineConfig(lanes_path=args.lanes)
     cfg = replace(cfg, pixelmap=replace(cfg.pixelmap, resolution=args.resolution, max_range=args.max_range,
                                                      refine=args.refine),
-                  calibration=replace(cfg.calibration, focal=args.focal))
+                  calibration=camera_config(args, cfg.calibration))
     res = process_clip(args.video, info=args.info, clip_dir=args.out, config=cfg, force=args.force, quiet=args.quiet)
     if res.status != "accepted":
         print(f"{args.video}: rejected ({res.reason}): {res.message} [recorded in {res.clip.path('clip')}]", file=sys.stderr)

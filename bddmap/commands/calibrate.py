@@ -5,12 +5,11 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ..calibration import CalibrationConfig, run_stage
+from ..calibration import run_stage
 from ..errors import RejectedClip
 from ..ingest import ingest
-from ..motion_height import MotionHeightConfig
 from ..trajectory import run_stage as run_trajectory
-from .common import add_force, add_quiet, bounded_float
+from .common import add_camera_options, add_force, add_quiet, camera_config
 
 HELP = "estimate the camera of a clip (K, mount yaw/pitch, height) from its ego-lane lines on straight road"
 
@@ -19,12 +18,7 @@ def add_arguments(p) -> None:
     p.add_argument("video", type=Path, metavar="CLIP.mov", help="the clip's video")
     p.add_argument("--info", type=Path, help="its info JSON (default: found beside the video or in an info/ folder)")
     p.add_argument("--out", type=Path, metavar="DIR", help="clip folder (default: as for `bddmap trajectory`)")
-    p.add_argument("--focal", type=bounded_float(50.0, 20000.0, "px"), metavar="PX", help="focal length in pixels (default 700 x width / 1280)")
-    p.add_argument("--lane-width", type=bounded_float(1.5, 8.0, "m"), default=3.6, metavar="M",
-                   help="width of the ego lane that fixes the camera height (default 3.6 m)")
-    p.add_argument("--height", type=bounded_float(0.2, 6.0, "m"), metavar="M", help="camera height above the ground, if known (overrides --lane-width)")
-    p.add_argument("--no-motion-height", action="store_true",
-                   help="take the height from the lane-width prior only, not from the road's motion against the GPS speed")
+    add_camera_options(p)
     p.add_argument("--lanes", type=Path, metavar="FILE",
                    help="lane lines per frame from another detector (data_spec/lanes.md) instead of the built-in one")
     add_force(p)
@@ -32,8 +26,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    config = CalibrationConfig(focal=args.focal, lane_width=args.lane_width, height=args.height,
-                               motion=MotionHeightConfig(enabled=not args.no_motion_height)).check()
+    config = camera_config(args)
     ing = ingest(args.video, info=args.info, clip_dir=args.out, force=args.force, quiet=args.quiet)
     try:
         run_trajectory(ing.clip, force=args.force)

@@ -81,3 +81,30 @@ def bounded_float(lo: float, hi: float, unit: str):
         return v
 
     return parse
+
+
+def add_camera_options(p: argparse.ArgumentParser) -> None:
+    """The calibration's camera options, shared by ``calibrate`` and ``build-pixelmap`` (so that a
+    pixel-map run keeps what a ``calibrate`` run was told: the stage compares its config)."""
+    from ..calibration import CalibrationConfig
+
+    c = CalibrationConfig()
+    p.add_argument("--focal", type=bounded_float(50.0, 20000.0, "px"), metavar="PX",
+                   help="focal length in pixels (default 700 x width / 1280)")
+    p.add_argument("--lane-width", type=bounded_float(1.5, 8.0, "m"), default=c.lane_width, metavar="M",
+                   help=f"width of the ego lane that fixes the camera height (default {c.lane_width:g} m)")
+    p.add_argument("--height", type=bounded_float(c.min_height, c.max_height, "m"), metavar="M",
+                   help="camera height above the ground, if known (overrides --lane-width and the height from motion)")
+    p.add_argument("--no-motion-height", action="store_true",
+                   help="take the height from the lane-width prior only, not from the road's motion against the GPS speed")
+
+
+def camera_config(args, base=None):
+    """The ``CalibrationConfig`` of ``add_camera_options``' arguments (on top of ``base``)."""
+    from dataclasses import replace
+
+    from ..calibration import CalibrationConfig
+
+    base = base or CalibrationConfig()
+    return replace(base, focal=args.focal, lane_width=args.lane_width, height=args.height,
+                   motion=replace(base.motion, enabled=not args.no_motion_height)).check()

@@ -6,6 +6,7 @@ Parses arguments and calls ``annotation_tool`` (``data_spec/review.md``).
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from ..errors import BddmapError
@@ -43,7 +44,9 @@ def run(args) -> int:
     from annotation_tool.logic import open_review, save_review
 
     if not args.max_megapixels > 0:
-        raise BddmapError("--max-megapixels must be positive")
+        print("usage: bddmap review CLIP_DIR [options]\nbddmap review: error: --max-megapixels must be positive",
+              file=sys.stderr)
+        return 2
     limits = {"max_side": args.max_side, "max_pixels": int(args.max_megapixels * 1e6)}
     if args.prepare_only or args.convert:
         session = open_review(args.clip_dir, **limits)

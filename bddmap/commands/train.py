@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from ..nemo.config import ABLATIONS
@@ -70,21 +71,25 @@ def _weights(text: str) -> tuple[float, ...]:
     return w
 
 
+def _usage_error(msg: str) -> int:
+    """An option that does not fit the stage: a usage error (exit 2), as argparse's own."""
+    print(f"usage: bddmap train DATASET --stage frontend|fusion [options]\nbddmap train: error: {msg}", file=sys.stderr)
+    return 2
+
+
 def run(args) -> int:
-    from ..errors import InputError
     from ..nemo import train as T
 
     T.threads(args.threads)
     if args.stage == "frontend":
         if args.ablation or args.frontend or args.class_weight or args.pose_noise or args.prior:
-            raise InputError("--ablation, --frontend, --class-weight, --prior and --pose-noise belong to --stage fusion",
-                             args.dataset)
+            return _usage_error("--ablation, --frontend, --class-weight, --prior and --pose-noise belong to --stage fusion")
         res = T.train_frontend(args.dataset, args.out, preset=args.preset, epochs=args.epochs, minutes=args.minutes,
                                seed=args.seed, batch_size=args.batch_size or 8, quiet=args.quiet, lr=args.lr or 1e-3,
                                augment=args.augment)
     else:
         if args.augment:
-            raise InputError("--augment belongs to --stage frontend", args.dataset)
+            return _usage_error("--augment belongs to --stage frontend")
         frontend = args.frontend or args.dataset / "checkpoints" / "frontend.pt"
         res = T.train_fusion(args.dataset, frontend, args.out, preset=args.preset, ablation=args.ablation,
                              epochs=args.epochs, minutes=args.minutes, seed=args.seed, batch_size=args.batch_size or 1,
