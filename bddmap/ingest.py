@@ -26,7 +26,6 @@ from pathlib import Path
 from .clipdir import ClipDir, file_fingerprint
 from .errors import InputError, RejectedClip
 from .info import BDD_ID, check_info_matches, find_info, read_info
-from .io import read_json
 from .schemas import validate_file
 from .video import count_decodable, probe
 
@@ -112,7 +111,7 @@ def check_clip_folder(clip: ClipDir, clip_id: str) -> None:
         raise InputError("clip.json is a folder, not a file", clip.path("clip"))
     if clip.exists("clip"):
         try:
-            other = read_json(clip.path("clip"), what="clip.json").get("clip_id")
+            other = clip.load_json("clip").get("clip_id")
         except (InputError, AttributeError):
             return  # a damaged manifest of ours: ingest writes it anew
         if isinstance(other, str) and other != clip_id:

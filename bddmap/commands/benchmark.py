@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
 
 from ..benchmark import ABLATION_NAMES, METHODS, BenchmarkConfig, run_benchmark
-from .common import add_quiet, positive_int
+from .common import add_quiet, positive_int, usage_error
 
 HELP = "score Overwrite, Maxpool and NeMO (tables 1-4: ego BEV, scene maps, ablations, pose noise) on a split"
 
@@ -81,8 +80,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _usage_error(msg: str) -> int:
-    print(f"usage: bddmap benchmark DATASET [options]\nbddmap benchmark: error: {msg}", file=sys.stderr)
-    return 2
+    return usage_error("benchmark", "DATASET [options]", msg)
 
 
 def run(args) -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -61,16 +62,6 @@ def fraction(text: str) -> float:
     return v
 
 
-def map_resolution(text: str) -> float:
-    """Metres per map pixel / cell (argparse type): 5 mm to 1 m.  Finer than 5 mm is no detail an
-    IPM of a dashcam frame has, and a 30 m footprint alone would be 6000 x 6000 px and more;
-    coarser than 1 m leaves a lane line less than a pixel."""
-    v = positive_float(text)
-    if not 0.005 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be between 0.005 and 1 m per pixel, got {text!r}")
-    return v
-
-
 def bounded_float(lo: float, hi: float, unit: str):
     """An argparse type: a number in [lo, hi] (what the quantity can physically be)."""
 
@@ -81,6 +72,11 @@ def bounded_float(lo: float, hi: float, unit: str):
         return v
 
     return parse
+
+
+#: metres per map pixel / cell: finer than 5 mm is no detail an IPM of a dashcam frame has (and a 30 m
+#: footprint alone would be 6000 x 6000 px and more); coarser than 1 m leaves a lane line less than a pixel
+map_resolution = bounded_float(0.005, 1.0, "m per pixel")
 
 
 def add_camera_options(p: argparse.ArgumentParser) -> None:
@@ -108,3 +104,9 @@ def camera_config(args, base=None):
     base = base or CalibrationConfig()
     return replace(base, focal=args.focal, lane_width=args.lane_width, height=args.height,
                    motion=replace(base.motion, enabled=not args.no_motion_height)).check()
+
+
+def usage_error(command: str, synopsis: str, msg: str) -> int:
+    """An option that does not fit the others, found after parsing: a usage error (exit 2), as argparse's own."""
+    print(f"usage: bddmap {command} {synopsis}\nbddmap {command}: error: {msg}", file=sys.stderr)
+    return 2

@@ -6,10 +6,10 @@ Parses arguments and calls ``annotation_tool`` (``data_spec/review.md``).
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from ..errors import BddmapError
+from .common import positive_float
 
 HELP = "review a clip's pixel map in LabelMe (right-click a point: the camera frame that saw it) -> annotation.json"
 
@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("clip_dir", type=Path, metavar="CLIP_DIR", help="a clip folder with pixelmap.png (bddmap build-pixelmap)")
     p.add_argument("--max-side", type=_positive_int, default=DEFAULT_MAX_SIDE, metavar="PX",
                    help=f"show maps larger than this on a side downscaled (default {DEFAULT_MAX_SIDE})")
-    p.add_argument("--max-megapixels", type=float, default=DEFAULT_MAX_PIXELS / 1e6, metavar="MPX",
+    p.add_argument("--max-megapixels", type=positive_float, default=DEFAULT_MAX_PIXELS / 1e6, metavar="MPX",
                    help=f"... or larger than this many megapixels (default {DEFAULT_MAX_PIXELS / 1e6:g})")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--prepare-only", action="store_true",
@@ -43,10 +43,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from annotation_tool.logic import open_review, save_review
 
-    if not args.max_megapixels > 0:
-        print("usage: bddmap review CLIP_DIR [options]\nbddmap review: error: --max-megapixels must be positive",
-              file=sys.stderr)
-        return 2
     limits = {"max_side": args.max_side, "max_pixels": int(args.max_megapixels * 1e6)}
     if args.prepare_only or args.convert:
         session = open_review(args.clip_dir, **limits)

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from ..nemo.config import ABLATIONS
-from .common import add_quiet, positive_float, positive_int
+from .common import add_quiet, positive_float, positive_int, usage_error
 
 HELP = "train the PV-to-BEV frontend (single frames) or NeMO's fusion (T-frame clips) on a dataset folder"
 
@@ -72,9 +71,7 @@ def _weights(text: str) -> tuple[float, ...]:
 
 
 def _usage_error(msg: str) -> int:
-    """An option that does not fit the stage: a usage error (exit 2), as argparse's own."""
-    print(f"usage: bddmap train DATASET --stage frontend|fusion [options]\nbddmap train: error: {msg}", file=sys.stderr)
-    return 2
+    return usage_error("train", "DATASET --stage frontend|fusion [options]", msg)
 
 
 def run(args) -> int:

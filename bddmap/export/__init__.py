@@ -32,7 +32,7 @@ from ..annotation import Annotation
 from ..clipdir import ClipDir
 from ..errors import InputError
 from ..geometry import BevGrid
-from ..io import read_image, read_json
+from ..io import read_image
 from ..rasterize import RasterStyle
 from ..schemas import validate
 from . import geojson, labelme, masks, nuscenes
@@ -84,7 +84,7 @@ def read_inputs(clip_dir, fmt: str, opts: ExportOptions) -> ClipInputs:
     ann, name = load_clip_annotation(clip, opts.source)
     safe_folder_name(ann.clip_id, clip.root / name)
     if clip.exists("clip"):  # the folder's own id decides (the export folder is named after it)
-        own = read_json(clip.path("clip"), what="clip.json")
+        own = clip.load_json("clip")
         own_id = own.get("clip_id") if isinstance(own, dict) else None
         if isinstance(own_id, str) and own_id != ann.clip_id:
             raise InputError(f"$.clip_id: {ann.clip_id!r} but this folder is clip {own_id!r} (clip.json)",

@@ -42,8 +42,6 @@ IMAGE = "pixelmap.png"
 #: labelme (x, y, 1) from pixelmap (u, v, 1).
 LABELME_FROM_PIXELMAP = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
 
-
-
 #: LabelMe's per-shape fields a reviewer can fill in (the shape's dialog: group id, description, flags):
 #: carried in the element's ``attributes`` under the same names, and put back there on export
 LABELME_FIELDS = ("description", "group_id", "flags")
@@ -56,6 +54,7 @@ def _labelme_field_ok(key: str, value) -> bool:
     if key == "group_id":
         return isinstance(value, int) and not isinstance(value, bool)
     return isinstance(value, dict) and all(isinstance(v, bool) for v in value.values())
+
 
 def labelme_from_world(grid: PixelmapGrid) -> np.ndarray:
     return LABELME_FROM_PIXELMAP @ grid.pixelmap_from_world()

@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import warnings
+import zipfile
 from pathlib import Path
 
 import torch
@@ -79,9 +80,7 @@ def read_verified(path: Path, fmt: str, what: str, config_cls, not_found: str = 
             warnings.simplefilter("ignore")
             blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # zip errors, unpickling refusals, truncation...
-        with open(path, "rb") as f:
-            zipped = f.read(2) == b"PK"
-        why = _one_line(e) if zipped else "not a PyTorch zip archive"
+        why = _one_line(e) if zipfile.is_zipfile(path) else "not a PyTorch zip archive"
         raise InputError(f"not a readable {what} checkpoint ({why})", path) from None
     got = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
     if wrong and got in wrong:

@@ -187,9 +187,7 @@ def read_predictions(path: str | os.PathLike, check_name: bool = True) -> BevPre
     except InputError:
         raise
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        with open(path, "rb") as f:
-            zipped = f.read(2) == b"PK"
-        why = ("not a zip archive" if not zipped
+        why = ("not a zip archive" if not zipfile.is_zipfile(path)
                else "it holds pickled (object) arrays, which bddmap never loads" if "pickle" in str(e)
                else (str(e).splitlines() or [type(e).__name__])[0][:160])
         raise InputError(f"not a readable BEV predictions file (.npz): {why}", path) from None
