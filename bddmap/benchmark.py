@@ -239,13 +239,14 @@ class SceneScore:
 
 def score_scene(preds: BevPredictions, ann: Annotation, fusers: dict, levels: list[float], seed: int,
                 style: RasterStyle = RasterStyle(), keep_maps: bool = False, tick=None,
-                register: dict | None = None) -> SceneScore:
+                register: dict | None = None, noise=None) -> SceneScore:
     """Fuse and score one scene for every (noise level, method); see the module docstring.
 
     ``fusers``: {method key: FuserBase}; ``register``: {method key: Registration} for the methods
     that fuse (and read their ego maps) at the poses of ``bddmap.nemo.register.refine_trajectory``
     run on the noisy poses (the same refined poses for every method of one level).
-    ``tick()`` is called after each (level, method).
+    ``tick()`` is called after each (level, method).  ``noise(poses, sigma, rng) -> poses``
+    replaces :func:`pose_noise` (for analyses that put the noise on some components only).
     """
     import torch
 
@@ -272,7 +273,7 @@ def score_scene(preds: BevPredictions, ann: Annotation, fusers: dict, levels: li
     probs_t = [torch.from_numpy(np.ascontiguousarray(preds.probs[t], dtype=np.float32)) for t in range(n)]
     mask_t = [torch.from_numpy(np.ascontiguousarray(mask[t])) for t in range(n)]
     for li, sigma in enumerate(levels):
-        measured = pose_noise(true, sigma, _noise_rng(seed, preds.clip_id, sigma))
+        measured = (noise or pose_noise)(true, sigma, _noise_rng(seed, preds.clip_id, sigma))
         key = _level_key(sigma)
         refined: dict = {}  # Registration -> the refined trajectory, once per level
         for name, fuser in fusers.items():

@@ -49,6 +49,7 @@ __all__ = [
     "image_from_camera",
     "image_from_ego_ground",
     "inverse",
+    "parabola_peak_offset",
     "pose_from_matrix",
     "project_ego_points",
     "rot_x",
@@ -64,6 +65,16 @@ __all__ = [
 #: ``camera_from_body`` rotation: camera x = -body y (right), camera y = -body z (down),
 #: camera z = body x (forward).
 CAMERA_FROM_BODY = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+
+
+# --------------------------------------------------------------------------- sub-sample peaks
+def parabola_peak_offset(a: float, b: float, c: float) -> float:
+    """Offset in [-0.5, 0.5] of the vertex of the parabola through (-1, a), (0, b), (1, c): the sub-sample
+    position of a maximum ``b`` between its neighbours ``a`` and ``c``; 0 where the parabola has no maximum."""
+    den = a - 2.0 * b + c
+    if not den < 0:
+        return 0.0
+    return float(min(0.5, max(-0.5, 0.5 * (a - c) / den)))
 
 
 # --------------------------------------------------------------------------- angles

@@ -45,7 +45,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .geometry import camera_from_ego, image_from_ego_ground
+from .geometry import camera_from_ego, image_from_ego_ground, parabola_peak_offset
 
 __all__ = ["MotionHeight", "MotionHeightConfig", "height_from_motion"]
 
@@ -294,8 +294,5 @@ def _time_groups(times: np.ndarray, max_gap: int, n: int) -> np.ndarray:
 
 
 def _parabola_peak(x: np.ndarray, y: np.ndarray, k: int) -> float:
-    y0, y1, y2 = y[k - 1], y[k], y[k + 1]
-    den = y0 - 2 * y1 + y2
-    off = 0.0 if den >= 0 else 0.5 * (y0 - y2) / den
-    off = max(-0.5, min(0.5, off))
-    return float(x[k] + off * (x[k + 1] - x[k]))
+    """Sub-sample position of the maximum y[k] on the uniform grid x."""
+    return float(x[k] + parabola_peak_offset(y[k - 1], y[k], y[k + 1]) * (x[k + 1] - x[k]))

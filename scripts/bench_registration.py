@@ -151,24 +151,17 @@ def main() -> int:
     print(f"\nScene-level All mIoU with noise {top:g} on some components only (Overwrite / Maxpool):\n")
     print("| noise on | Overwrite | Maxpool |")
     print("|---|---|---|")
-    original = bm.pose_noise
-    try:
-        for comp in ("none", "along", "across", "yaw", "along+yaw", "all"):
-            if comp not in ("none", "all"):
-                bm.pose_noise = component_noise(comp)
-            else:
-                bm.pose_noise = original
-            acc: dict = {}
-            lv = 0.0 if comp == "none" else top
-            for p, ann in scenes:
-                sc = bm.score_scene(p, ann, {"overwrite": Overwrite(), "maxpool": Maxpool()}, [lv], args.seed,
-                                    style=bm.raster_style(p.bev_grid.resolution))
-                for (table, _, m), (i, u) in sc.counts.items():
-                    if table == "scene":
-                        acc.setdefault(m, IoUAccumulator()).add_counts(i, u)
-            print(f"| {comp} | {acc['overwrite'].result()['all']:.1f} | {acc['maxpool'].result()['all']:.1f} |")
-    finally:
-        bm.pose_noise = original
+    for comp in ("none", "along", "across", "yaw", "along+yaw", "all"):
+        acc: dict = {}
+        lv = 0.0 if comp == "none" else top
+        for p, ann in scenes:
+            sc = bm.score_scene(p, ann, {"overwrite": Overwrite(), "maxpool": Maxpool()}, [lv], args.seed,
+                                style=bm.raster_style(p.bev_grid.resolution),
+                                noise=None if comp in ("none", "all") else component_noise(comp))
+            for (table, _, m), (i, u) in sc.counts.items():
+                if table == "scene":
+                    acc.setdefault(m, IoUAccumulator()).add_counts(i, u)
+        print(f"| {comp} | {acc['overwrite'].result()['all']:.1f} | {acc['maxpool'].result()['all']:.1f} |")
     return 0
 
 

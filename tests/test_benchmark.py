@@ -393,3 +393,29 @@ def test_register_adds_refined_pose_rows_and_the_headline(tmp_path):
     res2 = run_benchmark(BenchmarkConfig(ds, methods=("overwrite",), noise=(0.5,), predictions=pred,
                                          out=tmp_path / "o2", quiet=True, figures=0))
     assert res2["comparisons"]["headline"] == {}
+
+
+def test_score_scene_takes_another_noise_model(tmp_path):
+    from bddmap.annotation import load_annotation
+    from bddmap.benchmark import score_scene
+    from bddmap.nemo import Overwrite
+
+    ds, pred = make_dataset(tmp_path, prob_noise=0.0, n_scenes=1)
+    p = read_bev_predictions(pred / "scene0.npz")
+    ann = load_annotation(ds / "clips" / "scene0" / "annotation.json")
+    seen = []
+
+    def along_only(poses, sigma, rng):  # noise on x only (the road runs along x)
+        seen.append(sigma)
+        q = np.array(poses, dtype=np.float64)
+        q[:, 0] += rng.normal(0.0, sigma, len(q))
+        return q
+
+    def score(noise):
+        sc = score_scene(p, ann, {"overwrite": Overwrite()}, [0.5], 0, style=raster_style(BEV.resolution), noise=noise)
+        return sc.counts[("scene", "0.5", "overwrite")]
+
+    (i0, u0), (i1, u1) = score(None), score(along_only)
+    assert seen == [0.5]
+    # along the straight road the lines stay where they are: only the crossing suffers
+    assert i1[0] / u1[0] > i0[0] / u0[0] and i1[2] / u1[2] > i0[2] / u0[2]

@@ -140,3 +140,15 @@ def test_geo_round_trip_and_known():
     e2, n2, _ = o.world_from_geo(lat, lon)
     assert np.allclose(e2, [100, -50], atol=1e-6) and np.allclose(n2, [200, 30], atol=1e-6)
     assert g.GeoOrigin.from_json(o.to_json()) == o
+
+
+def test_parabola_peak_offset():
+    from bddmap.geometry import parabola_peak_offset
+
+    for v in (-0.4, -0.1, 0.0, 0.25, 0.5):  # samples at -1, 0, 1 of -(x - v)^2: the vertex is v
+        assert parabola_peak_offset(*[-((x - v) ** 2) for x in (-1, 0, 1)]) == pytest.approx(v)
+    assert parabola_peak_offset(0.0, 1.0, 0.99) == pytest.approx(0.5 * 0.99 / 1.01)
+    assert parabola_peak_offset(-2.0, 0.0, 0.0) == 0.5  # the maximum lies beyond the neighbour: clamped
+    assert parabola_peak_offset(1.0, 0.0, 1.0) == 0.0  # a minimum
+    assert parabola_peak_offset(1.0, 1.0, 1.0) == 0.0  # flat
+    assert parabola_peak_offset(float("nan"), 1.0, 0.0) == 0.0

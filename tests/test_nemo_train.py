@@ -210,4 +210,47 @@ def test_cli_frontend_augment(ds, tmp_path, capsys):
     capsys.readouterr()
     assert load_frontend(out, expected=frontend_preset("cpu"))[1]["augment"] is True
     rc = main(["train", str(ds), "--stage", "fusion", "--augment", "--epochs", "1", "--quiet", "--out", str(tmp_path / "f.pt")])
-    assert rc == 2 and "--augment belongs to --stage frontend" in capsys.readouterr().err
+    assert rc == 2 and "--augment and --full-grid belong to --stage frontend" in capsys.readouterr().err
+
+
+def test_full_grid_frontend_learns_and_predicts_every_cell():
+    """``full_grid``: the loss covers the cells the camera does not see, and they are marked valid."""
+    default, full = TINY, frontend_preset("cpu", rows=48, cols=48, resolution=0.625, full_grid=True)
+    vis = np.zeros((48, 48), bool)
+    vis[10:30] = True
+    assert default.valid(vis) is vis and full.valid(vis).all() and full.valid(torch.from_numpy(vis)).all()
+    assert FrontendConfig.from_json(full.to_json()) == full
+    d = default.to_dict()
+    del d["full_grid"]  # a checkpoint written before the option loads as the visible-cells frontend
+    assert FrontendConfig.from_json(__import__("json").dumps(d)) == default
+    net = IpmFrontend(full)
+    logits = torch.randn(1, 4, 48, 48, generator=torch.Generator().manual_seed(0))
+    mask = torch.from_numpy(vis)[None]
+    t0 = torch.zeros(1, 48, 48, dtype=torch.long)
+    t1 = t0.clone()
+    t1[:, 40:] = 1  # a divider where the camera sees nothing
+    for cfg, sensitive in ((default, False), (full, True)):
+        a, b = (float(net.loss(logits, t, cfg.valid(mask))) for t in (t0, t1))
+        assert (a != b) is sensitive, (cfg.full_grid, a, b)
+
+
+def test_cli_full_grid_frontend(ds, tmp_path, capsys):
+    from bddmap.nemo.data import NemoData
+    from bddmap.nemo.predictions import predict_scene
+    from bddmap.nemo.train import frontend_bev_source
+
+    out = tmp_path / "full.pt"
+    argv = ["train", str(ds), "--stage", "frontend", "--epochs", "1", "--full-grid", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    net, _ = load_frontend(out, expected=frontend_preset("cpu", full_grid=True))
+    data = NemoData(ds)
+    cid = data.scene_ids("val")[0]
+    vis = data.scene(cid).visibility(net.cfg.ipm)
+    assert not vis.all()  # the camera misses part of the grid, which this frontend predicts anyway
+    pred = predict_scene(net, data, cid)
+    assert pred.mask.all() and np.isfinite(pred.probs.astype(np.float32)).all()
+    probs, mask = frontend_bev_source(data, net, [cid])(cid, [int(pred.frame_index[0])])
+    assert mask.all() and probs.shape == (1, 4, 100, 100)
+    rc = main(["train", str(ds), "--stage", "fusion", "--full-grid", "--epochs", "1", "--quiet", "--out", str(tmp_path / "f.pt")])
+    assert rc == 2 and "--full-grid belong to --stage frontend" in capsys.readouterr().err

@@ -9,19 +9,9 @@ from ..export.nuscenes import MAP_NAMES, NuscenesConfig
 from ..geometry import BevGrid
 from ..progress import progress
 from ..rasterize import RasterStyle
-from .common import add_quiet, map_resolution
+from .common import add_quiet, map_resolution, positive_int
 
 HELP = "export clips as bddmap, nuscenes, labelme, geojson or masks (data_spec/formats.md)"
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text!r}")
-    return v
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -36,13 +26,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--nuscenes-map", choices=MAP_NAMES, default="boston-seaport",
                    help="map file name the devkit accepts (default boston-seaport)")
     g = p.add_argument_group("masks (HDMapNet conventions)")
-    g.add_argument("--thickness", type=_positive_int, default=5, help="line width in cells (default 5)")
+    g.add_argument("--thickness", type=positive_int, default=5, help="line width in cells (default 5)")
     g.add_argument("--ped-crossing", choices=("outline", "edges", "filled"), default="outline",
                    help="crossings as outline (default), two longest edges, or filled")
     g.add_argument("--labels", choices=("onehot", "multilabel"), default="onehot",
                    help="onehot = HDMapNet overlap filter (default); multilabel = classes drawn independently")
     g.add_argument("--scene-resolution", type=map_resolution, default=0.15, help="m per scene cell (default 0.15)")
-    g.add_argument("--frame-step", type=_positive_int, default=1, help="per-frame masks of every n-th frame")
+    g.add_argument("--frame-step", type=positive_int, default=1, help="per-frame masks of every n-th frame")
     add_quiet(p)
 
 

@@ -9,26 +9,16 @@ import argparse
 from pathlib import Path
 
 from ..errors import BddmapError
-from .common import positive_float
+from .common import positive_float, positive_int
 
 HELP = "review a clip's pixel map in LabelMe (right-click a point: the camera frame that saw it) -> annotation.json"
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
-    return v
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from annotation_tool.logic import DEFAULT_MAX_PIXELS, DEFAULT_MAX_SIDE
 
     p.add_argument("clip_dir", type=Path, metavar="CLIP_DIR", help="a clip folder with pixelmap.png (bddmap build-pixelmap)")
-    p.add_argument("--max-side", type=_positive_int, default=DEFAULT_MAX_SIDE, metavar="PX",
+    p.add_argument("--max-side", type=positive_int, default=DEFAULT_MAX_SIDE, metavar="PX",
                    help=f"show maps larger than this on a side downscaled (default {DEFAULT_MAX_SIDE})")
     p.add_argument("--max-megapixels", type=positive_float, default=DEFAULT_MAX_PIXELS / 1e6, metavar="MPX",
                    help=f"... or larger than this many megapixels (default {DEFAULT_MAX_PIXELS / 1e6:g})")

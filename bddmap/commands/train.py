@@ -38,6 +38,9 @@ def add_arguments(p) -> None:
                         "and frame; data_spec/nemo.md)")
     p.add_argument("--augment", action="store_true",
                    help="frontend: mirror frames left-right and jitter brightness / contrast during training")
+    p.add_argument("--full-grid", action="store_true",
+                   help="frontend: learn and predict every bev cell, those the camera does not see included, as "
+                        "HDMapNet does (default: the visible cells only; data_spec/nemo.md)")
     p.add_argument("--lr", type=positive_float, metavar="LR", help="Adam learning rate (default 1e-3, the paper's)")
     p.add_argument("--pose-noise", type=_sigma, default=0.0, metavar="SIGMA",
                    help="fusion: train on poses with Gaussian noise of up to SIGMA m (x, y) and SIGMA deg (yaw), "
@@ -81,12 +84,15 @@ def run(args) -> int:
     if args.stage == "frontend":
         if args.ablation or args.frontend or args.class_weight or args.pose_noise or args.prior:
             return _usage_error("--ablation, --frontend, --class-weight, --prior and --pose-noise belong to --stage fusion")
-        res = T.train_frontend(args.dataset, args.out, preset=args.preset, epochs=args.epochs, minutes=args.minutes,
-                               seed=args.seed, batch_size=args.batch_size or 8, quiet=args.quiet, lr=args.lr or 1e-3,
-                               augment=args.augment)
+        from ..nemo.frontend import frontend_preset
+
+        cfg = frontend_preset(args.preset, full_grid=args.full_grid)
+        res = T.train_frontend(args.dataset, args.out, preset=args.preset, cfg=cfg, epochs=args.epochs,
+                               minutes=args.minutes, seed=args.seed, batch_size=args.batch_size or 8, quiet=args.quiet,
+                               lr=args.lr or 1e-3, augment=args.augment)
     else:
-        if args.augment:
-            return _usage_error("--augment belongs to --stage frontend")
+        if args.augment or args.full_grid:
+            return _usage_error("--augment and --full-grid belong to --stage frontend")
         frontend = args.frontend or args.dataset / "checkpoints" / "frontend.pt"
         res = T.train_fusion(args.dataset, frontend, args.out, preset=args.preset, ablation=args.ablation,
                              epochs=args.epochs, minutes=args.minutes, seed=args.seed, batch_size=args.batch_size or 1,

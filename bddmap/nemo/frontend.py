@@ -17,7 +17,10 @@ project's default because it trains on two CPU cores in minutes:
 
 Training (``bddmap.nemo.train.train_frontend``): cross-entropy (HDMapNet-style
 semantic segmentation, class weights ``class_weight``) on the visible cells,
-Adam lr 1e-3, weight decay 1e-7 (paper section 4.1).
+Adam lr 1e-3, weight decay 1e-7 (paper section 4.1).  ``full_grid`` (beyond
+the default) trains on every cell of the grid and marks every cell of its
+predictions valid, like HDMapNet's camera frontends, which predict the whole
+grid, the cells no camera sees included (:meth:`FrontendConfig.valid`).
 
 Grids (``FRONTEND_PRESETS``): ``cpu`` (default) = 100 x 100 at 0.3 m (the
 paper's 30 m x 30 m at half resolution; 4 x fewer cells than the paper grid,
@@ -71,6 +74,7 @@ class FrontendConfig:
     channels: tuple = (16, 32, 64)  # U-Net widths: full, 1/2 and 1/4 resolution
     num_classes: int = 4  # background, divider, ped_crossing, boundary
     class_weight: tuple | None = (1.0, 3.0, 3.0, 3.0)  # cross-entropy weights per class (None = equal)
+    full_grid: bool = False  # predict every bev cell (HDMapNet-style): loss on the whole grid, no visibility mask out
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -98,6 +102,16 @@ class FrontendConfig:
     @property
     def ipm(self) -> IpmSpec:
         return IpmSpec(self.grid, self.supersample, self.horizon_margin_deg)
+
+    def valid(self, visibility):
+        """The cells this frontend predicts (its loss and its output mask): the visibility mask, or
+        (``full_grid``) every cell, the invisible ones guessed from the visible ones as a
+        PV-to-BEV network such as HDMapNet does.  ``visibility``: bool array or tensor (..., R, C)."""
+        if not self.full_grid:
+            return visibility
+        if isinstance(visibility, torch.Tensor):
+            return torch.ones_like(visibility, dtype=torch.bool)
+        return np.ones(np.shape(visibility), bool)
 
     def to_dict(self) -> dict:
         d = asdict(self)

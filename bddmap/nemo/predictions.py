@@ -262,7 +262,8 @@ def predict_scene(frontend, dataset, clip_id: str, sample_hz: float | None = Non
         bar.update(len(fr))
     bar.close()
     scene.close()
-    return BevPredictions(clip_id, probs, np.broadcast_to(vis, (len(frames),) + vis.shape).copy(),
+    valid = net.cfg.valid(vis)
+    return BevPredictions(clip_id, probs, np.broadcast_to(valid, (len(frames),) + vis.shape).copy(),
                           scene.poses[frames].astype(np.float64), np.asarray(frames, np.int64), spec.grid,
                           scene.geo_origin.to_json(), net.cfg.name)
 

@@ -46,7 +46,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..geometry import BevGrid
+from ..geometry import BevGrid, parabola_peak_offset
 from .bigmap import bev_world_xy
 
 __all__ = ["Registration", "refine_pose", "refine_trajectory"]
@@ -91,14 +91,6 @@ def _grown(bev: BevGrid, rows: int, cols: int) -> BevGrid:
     (the same cell centres, shifted indices)."""
     return BevGrid(rows=bev.rows + 2 * rows, cols=bev.cols + 2 * cols, resolution=bev.resolution,
                    x_min=bev.x_min - rows * bev.resolution)
-
-
-def _parabola(a: float, b: float, c: float) -> float:
-    """Offset in [-0.5, 0.5] of the vertex of the parabola through (-1, a), (0, b), (1, c)."""
-    den = a - 2 * b + c
-    if den >= 0:  # not a maximum
-        return 0.0
-    return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
 
 
 @torch.no_grad()
@@ -160,8 +152,8 @@ def refine_pose(read, probs: torch.Tensor, mask: torch.Tensor | None, pose, bev:
     if s - score0 <= reg.min_gain:
         return pose, {"applied": False, "reason": "no better match", "rho0": rho0,
                       "curvature": _curvature(surf0, Ra, Rc, res)}
-    fi = _parabola(float(score[i - 1, j]), s, float(score[i + 1, j])) if 0 < i < 2 * Ra else 0.0
-    fj = _parabola(float(score[i, j - 1]), s, float(score[i, j + 1])) if 0 < j < 2 * Rc else 0.0
+    fi = parabola_peak_offset(float(score[i - 1, j]), s, float(score[i + 1, j])) if 0 < i < 2 * Ra else 0.0
+    fj = parabola_peak_offset(float(score[i, j - 1]), s, float(score[i, j + 1])) if 0 < j < 2 * Rc else 0.0
     dv, du = (i - Ra) + fi, (j - Rc) + fj
     # the frame's bev cell (v, u) matches the map at cell (v + dv, u + du) of the rotated pose: rows run
     # against ego x and columns against ego y, so the ego origin moves by (-dv, -du) cells

@@ -191,9 +191,10 @@ def _frontend_eval(net: IpmFrontend, loader) -> tuple[float, dict]:
     with torch.no_grad():
         for b in loader:
             logits = net(b["image"], b["mask"])
-            tot += float(net.loss(logits, b["target"], b["mask"])) * len(b["image"])
+            valid = net.cfg.valid(b["mask"])
+            tot += float(net.loss(logits, b["target"], valid)) * len(b["image"])
             n += len(b["image"])
-            i, u = miou_counts(logits.argmax(1), b["target"], b["mask"])
+            i, u = miou_counts(logits.argmax(1), b["target"], valid)
             inter += i
             union += u
     net.train()
@@ -256,7 +257,7 @@ def train_frontend(dataset, out=None, preset: str = "cpu", cfg: FrontendConfig |
         for b in bar:
             if augment:
                 b = augment_frames(b, gen)
-            loss = net.loss(net(b["image"], b["mask"]), b["target"], b["mask"])
+            loss = net.loss(net(b["image"], b["mask"]), b["target"], cfg.valid(b["mask"]))
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -307,7 +308,7 @@ def frontend_bev_source(data: NemoData, net: IpmFrontend, clip_ids: list[str], q
     def source(cid, frames):
         probs, rows, vis = arrays[cid]
         ks = [rows[f] for f in frames]
-        return np.asarray(probs[ks], dtype=np.float32), np.repeat(vis[None], len(ks), 0)
+        return np.asarray(probs[ks], dtype=np.float32), np.repeat(net.cfg.valid(vis)[None], len(ks), 0)
 
     return source
 
