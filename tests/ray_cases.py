@@ -63,6 +63,7 @@ def test_ray_executor_equals_local(source, tmp_path, ray_local, capsys):
     assert (rows["11111111-noinfo00"]["status"], rows["11111111-noinfo00"]["reason"]) == ("rejected", "no_info")
     for f in ("summary.md", "splits.json", "stats.json"):
         assert (tmp_path / "ray" / f).read_text() == (tmp_path / "local" / f).read_text(), f
+    assert any(r["status"] == "accepted" for r in ray_rows)  # the comparisons below run
     for r in ray_rows:
         if r["status"] == "accepted":
             a, b = (tmp_path / d / "clips" / r["clip_id"] for d in ("ray", "local"))

@@ -298,46 +298,40 @@ def test_evaluation_region_matches_the_fusers_coverage():
     assert (region ^ seen.numpy()).sum() <= 0.002 * region.sum()
 
 
-def test_frontend_checkpoint_predictions_are_cached(tmp_path, monkeypatch):
-    """--frontend runs predict_scene per scene into OUT/predictions/ and reuses the files later."""
-    import bddmap.nemo.data as data_mod
-    import bddmap.nemo.frontend as frontend_mod
-    import bddmap.nemo.predictions as pred_mod
-    from bddmap.annotation import load_annotation
+def test_frontend_checkpoint_predictions_are_cached(nemo_dataset, tmp_path):
+    """--frontend runs the checkpoint over each scene into OUT/predictions/ and reuses the files later."""
+    from conftest import copy_dataset
 
-    ds, _ = make_dataset(tmp_path, n_scenes=2)
-    ck = tmp_path / "front.pt"
-    ck.write_bytes(b"weights")
-    calls = []
+    from bddmap.nemo.frontend import FrontendConfig, IpmFrontend, save_frontend
 
-    class Net:
-        def eval(self):
-            return self
-
-    def fake_predict(net, data, clip_id, quiet=True, **kw):
-        calls.append(clip_id)
-        ann = load_annotation(ds / "clips" / clip_id / "annotation.json")
-        poses = _poses("x" if clip_id == "scene0" else "y", FRAMES)
-        probs = bev_masks_batch(ann, poses, BEV, raster_style(BEV.resolution)).astype(np.float16)
-        mask = np.broadcast_to(_fov(BEV), (FRAMES, BEV.rows, BEV.cols)).copy()
-        return pred_mod.BevPredictions(clip_id, probs, mask, poses, np.arange(FRAMES, dtype=np.int64), BEV,
-                                       ORIGIN.to_json(), "fake-frontend")
-
-    monkeypatch.setattr(pred_mod, "predict_scene", fake_predict)
-    monkeypatch.setattr(frontend_mod, "load_frontend", lambda path, expected=None: (Net(), {}))
-    monkeypatch.setattr(data_mod, "NemoData", lambda root: object())
+    ds = copy_dataset(nemo_dataset, tmp_path / "ds")
+    cfg = FrontendConfig(rows=40, cols=40, resolution=0.75, supersample=2)
+    torch.manual_seed(0)
+    ck = save_frontend(tmp_path / "front.pt", IpmFrontend(cfg))
     out = tmp_path / "out"
     argv = ["benchmark", str(ds), "--frontend", str(ck), "--methods", "overwrite", "--noise", "0",
             "--out", str(out), "--quiet", "--figures", "0"]
-    assert main(argv) == 0
-    assert calls == ["scene0", "scene1"] and sorted(p.name for p in (out / "predictions").glob("*.npz")) == [
-        "scene0.npz", "scene1.npz"]
-    res = json.loads((out / "results.json").read_text())
-    assert res["config"]["predictions"]["predicted_scenes"] == 2
-    assert res["results"]["scene"]["0"]["overwrite"]["all"] == pytest.approx(100.0, abs=0.05)
-    assert main(argv) == 0 and calls == ["scene0", "scene1"]  # cached: not predicted again
-    ck.write_bytes(b"other weights")
-    assert main(argv) == 0 and calls == ["scene0", "scene1", "scene0", "scene1"]  # new checkpoint: redone
+    val = json.loads((ds / "splits.json").read_text())["val"]
+    assert len(val) == 1
+
+    def run():
+        assert main(argv) == 0
+        files = sorted((out / "predictions").glob("*.npz"))
+        assert [f.stem for f in files] == val
+        return json.loads((out / "results.json").read_text())["config"]["predictions"], files[0]
+
+    info, f = run()
+    assert info["predicted_scenes"] == 1 and info["cached_scenes"] == 0
+    p = read_bev_predictions(f, val[0])
+    assert p.extra["frontend_sha256"] == info["frontend_sha256"] and p.bev_grid == cfg.grid and p.frontend == "ipm_cnn"
+    stamp = f.stat().st_mtime_ns
+    info, f = run()  # cached: not predicted again
+    assert info["predicted_scenes"] == 0 and info["cached_scenes"] == 1 and f.stat().st_mtime_ns == stamp
+    torch.manual_seed(1)
+    save_frontend(ck, IpmFrontend(cfg))  # other weights: predicted again
+    info2, f = run()
+    assert info2["predicted_scenes"] == 1 and info2["frontend_sha256"] != info["frontend_sha256"]
+    assert read_bev_predictions(f, val[0]).extra["frontend_sha256"] == info2["frontend_sha256"]
 
 
 def test_ground_truth_beside_the_predictions_wins(tmp_path):

@@ -58,11 +58,12 @@ def test_batch_isolates_failures_and_resumes(source, tmp_path, capsys):
     assert len(rows) == 4
     assert rows["11111111-noinfo00"][:2] == ("rejected", "no_info")
     assert rows["00000000-badvideo"][0] == "failed" and rows["00000000-badvideo"][1] == "input_error"
-    assert "of 4 clips accepted" in out
-    summary = (ds / "summary.md").read_text()
-    assert "of 4 clips accepted" in summary and "no_info" in summary
-    splits = json.loads((ds / "splits.json").read_text())
     accepted = [c for c, r in rows.items() if r[0] == "accepted"]
+    assert accepted, rows  # the checks below run on the accepted clips (the 192x108 curve has no key frames)
+    assert f"{len(accepted)} of 4 clips accepted" in out
+    summary = (ds / "summary.md").read_text()
+    assert f"{len(accepted)} of 4 clips accepted" in summary and "no_info" in summary
+    splits = json.loads((ds / "splits.json").read_text())
     assert sorted(splits["train"] + splits["val"]) == sorted(accepted)
     assert (ds / "stats_elements.png").is_file() and (ds / "stats.json").is_file()
     # a rerun skips everything that is up to date and gives the same index
@@ -85,14 +86,13 @@ def test_batch_isolates_failures_and_resumes(source, tmp_path, capsys):
         assert cv2.imread(str(ds / f"stats_{key}.png")) is not None
     assert sum(stats["elements"]["counts"].values()) == sum(sum((r[2] or {}).values()) for r in rows.values() if r[0] == "accepted")
     # a damaged output (a crash mid-way through an outside tool, a disk error) is rebuilt
-    for cid in accepted:
-        png = ds / "clips" / cid / "pixelmap.png"
-        png.write_bytes(png.read_bytes()[:100])
-        assert main(["build-dataset", str(source / "videos"), str(source / "info"), "--out", str(ds), "--workers", "1", "--quiet"]) == 0
-        r = {x["clip_id"]: x for x in json.loads((ds / "index.json").read_text())["clips"]}[cid]
-        assert r["stages"]["pixelmap"] == "done"
-        assert png.stat().st_size > 1000
-        break
+    cid = accepted[0]
+    png = ds / "clips" / cid / "pixelmap.png"
+    png.write_bytes(png.read_bytes()[:100])
+    assert main(["build-dataset", str(source / "videos"), str(source / "info"), "--out", str(ds), "--workers", "1", "--quiet"]) == 0
+    r = {x["clip_id"]: x for x in json.loads((ds / "index.json").read_text())["clips"]}[cid]
+    assert r["stages"]["pixelmap"] == "done"
+    assert png.stat().st_size > 1000
     # an existing splits.json is kept (a grown dataset keeps its val scenes) unless --resplit
     argv = ["build-dataset", str(source / "videos"), str(source / "info"), "--out", str(ds), "--workers", "1", "--quiet"]
     swapped = {**splits, "train": splits["val"], "val": splits["train"]}
@@ -127,6 +127,7 @@ def test_interrupted_batch_equals_uninterrupted(source, tmp_path):
         p.wait()
     subprocess.run(cmd + ["--out", str(ds)], check=True, capture_output=True)
     assert _rows(ds) == _rows(ref)
+    assert "accepted" in [r[0] for r in _rows(ref).values()]  # the byte comparisons below run
     for cid, r in _rows(ref).items():
         if r[0] == "accepted":
             for f in ("pixelmap.png", "pixelmap_source.png"):

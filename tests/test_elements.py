@@ -71,6 +71,7 @@ def test_true_map_colour_of_the_centre_line(truth_clip):
     r, clip, _ = truth_clip
     truth = truth_in_area(load_annotation(r.map), seen_area(clip))
     ann = load_annotation(clip.path("elements"))
+    assert truth.of_class("divider") and ann.of_class("divider")
     for t in truth.of_class("divider"):
         near = min(ann.of_class("divider"), key=lambda e: e.geometry.distance(t.geometry.interpolate(0.5, normalized=True)))
         assert near.attributes["color"] == t.attributes["color"], (t.attributes, near.attributes)

@@ -20,11 +20,13 @@ def _write(path, obj):
 
 # ------------------------------------------------------------------ real files
 def test_real_files(bdd_info_dir):
+    raw = json.loads((bdd_info_dir / f"{BDD_MOVING}.json").read_text())
     m = read_info(bdd_info_dir / f"{BDD_MOVING}.json")
-    assert m.clip_id == BDD_MOVING and m.n_fixes == 41 and m.fix_source == "locations"
-    assert m.start_ms == 1490222251368 and m.duration_s == pytest.approx(40.032)
-    assert m.gyro.shape == (2002, 4) and m.accel.shape[1] == 4
-    assert np.all(np.isfinite(m.lat)) and np.all(m.accuracy == 10.0)
+    assert m.clip_id == BDD_MOVING and m.n_fixes == len(raw["locations"]) > 30 and m.fix_source == "locations"
+    assert m.start_ms == raw["startTime"] and m.duration_s == pytest.approx((raw["endTime"] - raw["startTime"]) / 1000)
+    assert m.gyro.shape == (len(raw["gyro"]), 4) and m.accel.shape == (len(raw["accelerometer"]), 4)
+    np.testing.assert_allclose(m.lat, [f["latitude"] for f in raw["locations"]])
+    np.testing.assert_array_equal(m.accuracy, [f["accuracy"] for f in raw["locations"]])
     s = read_info(bdd_info_dir / f"{BDD_STATIONARY}.json")
     assert s.clip_id == BDD_STATIONARY and np.nanmax(s.speed) < 1.5
 

@@ -100,7 +100,7 @@ def test_lanes_json_round_trip_and_scaling(tmp_path):
     back = load_lanes(path, (1280, 720))
     assert sorted(back) == [12, 20]
     assert back[20].lines == ()
-    assert len(back[12].lines) == len(res.lines)
+    assert len(res.lines) >= 2 and len(back[12].lines) == len(res.lines)  # the ego lines at least
     for a, b in zip(back[12].lines, res.lines):
         np.testing.assert_allclose(a.points, b.points, atol=0.01)
         assert (a.side, a.type) == (b.side, b.type)

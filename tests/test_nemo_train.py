@@ -213,7 +213,7 @@ def test_cli_frontend_augment(ds, tmp_path, capsys):
     assert rc == 2 and "--augment and --full-grid belong to --stage frontend" in capsys.readouterr().err
 
 
-def test_full_grid_frontend_learns_and_predicts_every_cell():
+def test_full_grid_loss_covers_the_unseen_cells():
     """``full_grid``: the loss covers the cells the camera does not see, and they are marked valid."""
     default, full = TINY, frontend_preset("cpu", rows=48, cols=48, resolution=0.625, full_grid=True)
     vis = np.zeros((48, 48), bool)

@@ -273,7 +273,9 @@ def test_accuracy_on_simulated_drive(tmp_path, seed):
 
 # ------------------------------------------------------------------ accuracy on bddmap.synth clips
 def _synth():
-    return pytest.importorskip("bddmap.synth", reason="bddmap.synth not available")
+    import bddmap.synth
+
+    return bddmap.synth
 
 
 def synth_accuracy(t: Trajectory, truth_x, truth_y, truth_yaw, truth_speed, raw_error) -> dict:
@@ -293,10 +295,7 @@ def test_accuracy_on_synth_plans(tmp_path, seed):
     p = synth.plan(synth.SynthConfig(seed=seed))
     info = tmp_path / "info.json"
     info.write_text(json.dumps(p.info()))
-    try:
-        t = compute_trajectory(read_info(info), synth.FPS, p.n_frames)
-    except RejectedClip as e:  # the synth may draw a clip that must be rejected
-        pytest.skip(f"seed {seed} rejected: {e.reason}")
+    t = compute_trajectory(read_info(info), synth.FPS, p.n_frames)  # these seeds draw ordinary drives: accepted
     x, y, yaw = p.to_truth.poses(*p.poses_internal.T)
     raw = p.gps.applied_error[~p.gps.repeated]
     acc = synth_accuracy(t, x, y, yaw, p.speed, raw)

@@ -144,7 +144,9 @@ def test_bands_of_a_rotated_video_are_whole_upright_frames(tmp_path):
     path = write_test_video(tmp_path / "r.mov", n_frames=4, size=(48, 64), rotation_ccw=-90, frame_fn=lambda i: coded)
     with VideoReader(path) as v, VideoReader(path) as ref:
         assert v.band_rows((10, 20)) is None
-        for i, f in v.iter_bands((10, 20)):
+        got = list(v.iter_bands((10, 20)))
+        assert [i for i, _ in got] == [0, 1, 2, 3]
+        for i, f in got:
             np.testing.assert_array_equal(f, ref.read(i))
 
 
