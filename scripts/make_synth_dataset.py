@@ -115,6 +115,11 @@ def main() -> int:
     ap.add_argument("--no-augment", action="store_true",
                     help="train the frontend without --augment (mirrored frames, brightness/contrast jitter); "
                          "augmenting gains ~2 points of frontend val mIoU on the default dataset")
+    ap.add_argument("--full-grid", action="store_true",
+                    help="train the frontend with --full-grid: it guesses the bev cells its camera does not see, as "
+                         "HDMapNet does (the paper's setting; README, 'What the measurements say')")
+    ap.add_argument("--prior", choices=("none", "overwrite", "gated"),
+                    help="the fusion's prior (bddmap train --prior; default the cpu preset's, overwrite)")
     args = ap.parse_args()
     if args.full:
         args.duration, args.size = 40.0, "1280x720"
@@ -147,13 +152,19 @@ def main() -> int:
     extra = []
     frontend = ds / "checkpoints" / "frontend.pt"
     if args.keep_frontend and frontend.is_file():
+        from bddmap.nemo.frontend import load_frontend
+
+        if load_frontend(frontend)[0].cfg.full_grid != args.full_grid:
+            raise SystemExit(f"make_synth_dataset: {frontend} was trained {'without' if args.full_grid else 'with'} "
+                             "--full-grid; drop --keep-frontend to train it again")
         print(f"keeping the frontend {frontend}")
     else:
         sh("train", ds, "--stage", "frontend", "--minutes", args.frontend_minutes, "--threads", 1,
-           *([] if args.no_augment else ["--augment"]), "--quiet")
+           *([] if args.no_augment else ["--augment"]), *(["--full-grid"] if args.full_grid else []), "--quiet")
     if not args.skip_train:
         sh("train", ds, "--stage", "fusion", "--minutes", args.fusion_minutes, "--threads", 1,
-           "--class-weight", args.class_weight, "--pose-noise", args.pose_noise, "--quiet")
+           "--class-weight", args.class_weight, "--pose-noise", args.pose_noise,
+           *(["--prior", args.prior] if args.prior else []), "--quiet")
         methods += ",nemo"
         extra = ["--checkpoint", ds / "checkpoints" / "fusion.pt"]
     sh("benchmark", ds, "--split", "val", "--methods", methods, "--noise", args.noise,
