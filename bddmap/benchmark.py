@@ -15,7 +15,7 @@ rasterized annotation:
 
 * **ego** (table 1): after each frame's ``step`` the map is read back into that
   frame's ego grid (``read_ego``) and compared with the frame's GT masks
-  (``bev_masks`` at the true pose) inside the frame's visibility mask; the
+  (``bev_masks`` at the true pose) inside the frame's mask (the cells it predicts); the
   frontend's own per-frame prediction is scored the same way (the single-frame
   row);
 * **scene** (table 2, 3, 4): the final map is rendered on the scene grid and
@@ -726,7 +726,7 @@ def results_markdown(results: dict) -> str:
     # table 1
     L += [f"## Table 1: per-timestamp ego BEV{noise_note}", "",
           "Each frame's map read back into its ego grid right after the frame is fused, within the "
-          "frame's visibility mask.", "",
+          "frame's mask (the cells the frontend predicts).", "",
           "| | Temp | Divider | Ped Crossing | Boundary | All | Δ All |", "|---|---|---|---|---|---|---|"]
     front = res.get("frontend")
     fa = front["all"] if front else None

@@ -34,6 +34,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,7 +73,7 @@ def parabola_peak_offset(a: float, b: float, c: float) -> float:
     """Offset in [-0.5, 0.5] of the vertex of the parabola through (-1, a), (0, b), (1, c): the sub-sample
     position of a maximum ``b`` between its neighbours ``a`` and ``c``; 0 where the parabola has no maximum."""
     den = a - 2.0 * b + c
-    if not den < 0:
+    if not (den < 0 and math.isfinite(den) and math.isfinite(a - c)):
         return 0.0
     return float(min(0.5, max(-0.5, 0.5 * (a - c) / den)))
 

@@ -121,6 +121,8 @@ def main() -> int:
     ap.add_argument("--prior", choices=("none", "overwrite", "gated"),
                     help="the fusion's prior (bddmap train --prior; default the cpu preset's, overwrite)")
     args = ap.parse_args()
+    if args.skip_train and args.prior:
+        ap.error("--prior belongs to the fusion, which --skip-train does not train")
     if args.full:
         args.duration, args.size = 40.0, "1280x720"
     t0 = time.time()

@@ -152,3 +152,4 @@ def test_parabola_peak_offset():
     assert parabola_peak_offset(1.0, 0.0, 1.0) == 0.0  # a minimum
     assert parabola_peak_offset(1.0, 1.0, 1.0) == 0.0  # flat
     assert parabola_peak_offset(float("nan"), 1.0, 0.0) == 0.0
+    assert parabola_peak_offset(float("-inf"), 0.0, -1.0) == 0.0  # not a finite parabola: no offset

@@ -250,6 +250,7 @@ def test_cli_full_grid_frontend(ds, tmp_path, capsys):
     assert not vis.all()  # the camera misses part of the grid, which this frontend predicts anyway
     pred = predict_scene(net, data, cid)
     assert pred.mask.all() and np.isfinite(pred.probs.astype(np.float32)).all()
+    assert pred.frontend == "ipm_cnn, full grid"  # a results table says which kind of frontend it scored
     probs, mask = frontend_bev_source(data, net, [cid])(cid, [int(pred.frame_index[0])])
     assert mask.all() and probs.shape == (1, 4, 100, 100)
     rc = main(["train", str(ds), "--stage", "fusion", "--full-grid", "--epochs", "1", "--quiet", "--out", str(tmp_path / "f.pt")])

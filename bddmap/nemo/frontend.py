@@ -74,7 +74,7 @@ class FrontendConfig:
     channels: tuple = (16, 32, 64)  # U-Net widths: full, 1/2 and 1/4 resolution
     num_classes: int = 4  # background, divider, ped_crossing, boundary
     class_weight: tuple | None = (1.0, 3.0, 3.0, 3.0)  # cross-entropy weights per class (None = equal)
-    full_grid: bool = False  # predict every bev cell (HDMapNet-style): loss on the whole grid, no visibility mask out
+    full_grid: bool = False  # predict every bev cell (HDMapNet-style): loss on the whole grid, output mask = every cell
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))

@@ -4,7 +4,7 @@ Format (``data_spec/bev_predictions.md``): one ``PRED_DIR/<clip_id>.npz`` per
 scene (``numpy.savez``, no pickles) with
 
     probs        (N, 4, rows, cols) float16  class probabilities: background, divider, ped_crossing, boundary
-    mask         (N, rows, cols)    bool     visibility (cells outside it are ignored)
+    mask         (N, rows, cols)    bool     the cells predicted: visibility, or all (cells outside are ignored)
     poses        (N, 3)             float64  world_from_ego (x, y, yaw) of each frame
     frame_index  (N,)               int64    video frame of each row, strictly increasing
     meta         ()                 str      JSON: {"format": "bddmap.bev_predictions", "version": 1,
@@ -265,7 +265,7 @@ def predict_scene(frontend, dataset, clip_id: str, sample_hz: float | None = Non
     valid = net.cfg.valid(vis)
     return BevPredictions(clip_id, probs, np.broadcast_to(valid, (len(frames),) + vis.shape).copy(),
                           scene.poses[frames].astype(np.float64), np.asarray(frames, np.int64), spec.grid,
-                          scene.geo_origin.to_json(), net.cfg.name)
+                          scene.geo_origin.to_json(), net.cfg.name + (", full grid" if net.cfg.full_grid else ""))
 
 
 def predict_dataset(frontend, dataset, out_dir: str | os.PathLike, split: str = "val", sample_hz: float | None = None,

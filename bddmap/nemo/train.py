@@ -5,7 +5,7 @@ trained separately:
 
 * :func:`train_frontend` - the default frontend (``bddmap.nemo.frontend``) on
   the single frames of the train scenes (samples at 2.5 Hz): weighted
-  cross-entropy on the visible cells, Adam lr 1e-3, weight decay 1e-7.
+  cross-entropy on the visible cells (every cell with ``full_grid``), Adam lr 1e-3, weight decay 1e-7.
 * :func:`train_fusion` - NeMO (LSA + HomoGridFusion) on the T = 4 / D = 4
   training clips.  The frontend is frozen (eval mode); its per-frame bev
   probabilities are computed once per scene and cached on disk
@@ -21,7 +21,7 @@ trained separately:
 
 Both validate on the val split every epoch (loss and mIoU: HDMapNet's IoU per
 class with intersection and union summed over the split; the frontend on the
-visible bev cells, the fusion on the observed plane cells) and keep the best
+visible bev cells or, ``full_grid``, all of them; the fusion on the observed plane cells) and keep the best
 checkpoint (lowest val loss; train loss without val scenes).  ``seed`` makes a
 run repeatable (weights init, shuffling; ``minutes`` budgets are not, as they
 depend on the machine's speed).
