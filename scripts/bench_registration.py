@@ -29,9 +29,8 @@ import torch
 import bddmap.benchmark as bm
 from bddmap.annotation import load_annotation
 from bddmap.metrics_iou import IoUAccumulator
-from bddmap.nemo.baselines import Maxpool, Overwrite
+from bddmap.nemo.baselines import Maxpool, Overwrite, RangeWeightedMean
 from bddmap.nemo.predictions import ground_truth_path
-from bddmap.nemo.baselines import RangeWeightedMean
 from bddmap.nemo.model import StreamFuser
 from bddmap.nemo.register import Registration, refine_pose, refine_trajectory
 

@@ -303,12 +303,12 @@ def frontend_bev_source(data: NemoData, net: IpmFrontend, clip_ids: list[str], q
 
         g = spec.grid
         probs = _cached_npy(path, (len(ipm), 4, g.rows, g.cols), np.float16, fill, info)
-        arrays[cid] = (probs, rows, vis)
+        arrays[cid] = (probs, rows, net.cfg.valid(vis))  # the cells the frontend predicts
 
     def source(cid, frames):
-        probs, rows, vis = arrays[cid]
+        probs, rows, valid = arrays[cid]
         ks = [rows[f] for f in frames]
-        return np.asarray(probs[ks], dtype=np.float32), np.repeat(net.cfg.valid(vis)[None], len(ks), 0)
+        return np.asarray(probs[ks], dtype=np.float32), np.repeat(valid[None], len(ks), 0)
 
     return source
 
