@@ -10,7 +10,8 @@
    accordingly (into the ego frame of the nearest true pose, back out with that
    frame's estimated pose) and written as the clip's ``annotation.json``.  The
    per-frame ground truth in the ego grid is then the truth itself.
-4. ``bddmap train --stage frontend --augment`` and ``--stage fusion`` (cpu preset), with time budgets.
+4. ``bddmap train --stage frontend --augment`` and ``--stage fusion`` (cpu preset, the gated prior, the
+   Lovasz term, class weights 1,3,3,3), with time budgets.
 5. ``bddmap benchmark --register`` on the val split: Overwrite, Maxpool, NeMO at pose noise 0, 0.1,
    0.5, each also at the poses refined by frame-to-frame registration (rows "+ reg").
 
@@ -119,10 +120,17 @@ def main() -> int:
                     help="train the frontend with --full-grid: it guesses the bev cells its camera does not see, as "
                          "HDMapNet does (the paper's setting; README, 'What the measurements say')")
     ap.add_argument("--prior", choices=("none", "overwrite", "gated"),
-                    help="the fusion's prior (bddmap train --prior; default the cpu preset's, overwrite)")
+                    help="the fusion's prior (bddmap train --prior; default gated; the cpu preset's is overwrite)")
+    ap.add_argument("--lovasz", type=float,
+                    help="weight of the fusion's Lovasz-softmax term (bddmap train --lovasz; default 3; 0 = the "
+                         "paper's cross-entropy alone)")
     args = ap.parse_args()
-    if args.skip_train and args.prior:
-        ap.error("--prior belongs to the fusion, which --skip-train does not train")
+    if args.skip_train and (args.prior or args.lovasz is not None):
+        ap.error("--prior and --lovasz belong to the fusion, which --skip-train does not train")
+    args.prior = args.prior or "gated"
+    args.lovasz = 3.0 if args.lovasz is None else args.lovasz
+    if not 0.0 <= args.lovasz <= 100.0:  # NaN fails too; bddmap train's range, checked before hours of work
+        ap.error(f"--lovasz must be between 0 and 100, got {args.lovasz}")
     if args.full:
         args.duration, args.size = 40.0, "1280x720"
     t0 = time.time()
@@ -166,7 +174,7 @@ def main() -> int:
     if not args.skip_train:
         sh("train", ds, "--stage", "fusion", "--minutes", args.fusion_minutes, "--threads", 1,
            "--class-weight", args.class_weight, "--pose-noise", args.pose_noise,
-           *(["--prior", args.prior] if args.prior else []), "--quiet")
+           "--prior", args.prior, "--lovasz", args.lovasz, "--quiet")
         methods += ",nemo"
         extra = ["--checkpoint", ds / "checkpoints" / "fusion.pt"]
     sh("benchmark", ds, "--split", "val", "--methods", methods, "--noise", args.noise,

@@ -170,6 +170,66 @@ def test_soft_targets_and_many_to_many_loss():
     assert out.step_logits is not None  # kept automatically for many-to-many
     onehot = torch.nn.functional.one_hot(torch.randint(0, 4, (2, 32, 32)), 4).permute(0, 3, 1, 2).float()
     assert torch.isfinite(m.loss(out, onehot))
+    # the Lovasz term of many-to-many: each step's logits on that step's cells, averaged over the steps
+    ids = onehot.argmax(1)
+    want = sum(model._masked_ce(out.step_logits[:, t], ids, out.step_masks[:, t])
+               + 0.5 * model.lovasz_softmax(out.step_logits[:, t], ids, out.step_masks[:, t]) for t in range(2)) / 2
+    assert m.loss(out, ids, lovasz=0.5).item() == pytest.approx(want.item(), rel=1e-6)
+    assert m.loss(out, ids, lovasz=0.5).item() > m.loss(out, ids).item() + 1e-3
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_lovasz_of_a_hard_prediction_is_one_minus_iou(seed):
+    """On saturated (0/1) probabilities the Lovasz extension is the Jaccard loss itself: the mean
+    over the present map classes of 1 - IoU on the masked cells (the benchmark's per-class IoU)."""
+    g = torch.Generator().manual_seed(seed)
+    target = torch.randint(0, 4, (2, 12, 12), generator=g)
+    target[target == 2] = 0 if seed % 2 else 2  # odd seeds: a map class absent from the target
+    pred = torch.where(torch.rand(2, 12, 12, generator=g) < 0.3, torch.randint(0, 4, (2, 12, 12), generator=g), target)
+    mask = torch.rand(2, 12, 12, generator=g) < 0.8
+    logits = torch.nn.functional.one_hot(pred, 4).permute(0, 3, 1, 2).double() * 60.0
+    want = []
+    for c in (1, 2, 3):
+        t, p = (target == c) & mask, (pred == c) & mask
+        if t.any():
+            want.append(1.0 - float((t & p).sum()) / float((t | p).sum()))
+    got = float(model.lovasz_softmax(logits, target, mask))
+    assert got == pytest.approx(sum(want) / len(want), abs=1e-9)
+    # cells outside the mask do not count, whatever they hold
+    scrambled = torch.where(mask[:, None], logits, -logits)
+    assert float(model.lovasz_softmax(scrambled, target, mask)) == pytest.approx(got, abs=1e-9)
+
+
+def test_lovasz_term_trains_towards_the_iou():
+    """Gradient descent on the Lovasz term alone raises the IoU of the argmax; clip_loss adds it."""
+    g = torch.Generator().manual_seed(0)
+    target = torch.zeros(1, 16, 16, dtype=torch.long)
+    target[:, :, 5] = 1
+    target[:, 8:10, :] = 2
+    mask = torch.ones(1, 16, 16, dtype=torch.bool)
+    logits = (torch.randn(1, 4, 16, 16, generator=g) * 0.1).requires_grad_()
+    opt = torch.optim.Adam([logits], lr=0.1)
+    first = None
+    for _ in range(60):
+        opt.zero_grad()
+        loss = model.lovasz_softmax(logits, target, mask)
+        first = loss.item() if first is None else first
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.3 * first
+    pred = logits.argmax(1)
+    for c in (1, 2):
+        assert float(((pred == c) & (target == c)).sum()) / float(((pred == c) | (target == c)).sum()) > 0.9
+    # no map class present: zero, with a gradient graph
+    empty = model.lovasz_softmax(logits, torch.zeros_like(target), mask)
+    assert empty.item() == 0.0 and empty.requires_grad
+    out = model.ClipOutput(logits.detach(), mask, None, mask[:, None])
+    ce = float(model.clip_loss(out, target))
+    assert float(model.clip_loss(out, target, lovasz=2.0)) == pytest.approx(
+        ce + 2.0 * float(model.lovasz_softmax(logits.detach(), target, mask)))
+    onehot = torch.nn.functional.one_hot(target, 4).permute(0, 3, 1, 2).float()
+    with pytest.raises(ValueError, match="class-id targets"):
+        model.clip_loss(out, onehot, lovasz=1.0)
 
 
 @pytest.mark.parametrize("frame", ["world", "ego"])

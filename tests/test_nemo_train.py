@@ -157,21 +157,24 @@ def test_pose_noise_augmentation(ds, tiny_frontend, tmp_path, capsys):
     assert rc == 2 and "belong to --stage fusion" in capsys.readouterr().err
 
 
-def test_cli_prior_and_learning_rate(ds, tiny_frontend, tmp_path, capsys):
+def test_cli_prior_learning_rate_and_lovasz(ds, tiny_frontend, tmp_path, capsys):
     out = tmp_path / "gated.pt"
     argv = ["train", str(ds), "--stage", "fusion", "--frontend", str(tiny_frontend.checkpoint), "--epochs", "1",
-            "--prior", "gated", "--lr", "3e-4", "--out", str(out), "--quiet"]
+            "--prior", "gated", "--lr", "3e-4", "--lovasz", "0.5", "--out", str(out), "--quiet"]
     assert main(argv) == 0
     capsys.readouterr()
     model, meta = load_fusion(out)
     assert model.cfg.prior == "gated" and model.cfg.preset == "cpu" and meta["lr"] == pytest.approx(3e-4)
+    assert meta["lovasz"] == 0.5
     assert model.fusion.block2.mlp[-1].out_features == 5  # four classes + the gate
     with pytest.raises(InputError, match="another config .*prior"):
         load_fusion(out, expected=preset("cpu"))
-    rc = main(["train", str(ds), "--stage", "frontend", "--prior", "none", "--epochs", "1", "--quiet",
-               "--out", str(tmp_path / "f.pt")])
-    assert rc == 2 and "belong to --stage fusion" in capsys.readouterr().err
-    for bad in (["--prior", "maxpool"], ["--lr", "0"], ["--lr", "-1e-3"]):
+    for fusion_only in (["--prior", "none"], ["--lovasz", "1"]):
+        rc = main(["train", str(ds), "--stage", "frontend", *fusion_only, "--epochs", "1", "--quiet",
+                   "--out", str(tmp_path / "f.pt")])
+        assert rc == 2 and "belong to --stage fusion" in capsys.readouterr().err
+    for bad in (["--prior", "maxpool"], ["--lr", "0"], ["--lr", "-1e-3"], ["--lovasz", "-1"], ["--lovasz", "nan"],
+                ["--lovasz", "101"]):
         with pytest.raises(SystemExit) as e:
             main(["train", str(ds), "--stage", "fusion", *bad])
         assert e.value.code == 2

@@ -45,20 +45,32 @@ def add_arguments(p) -> None:
     p.add_argument("--pose-noise", type=_sigma, default=0.0, metavar="SIGMA",
                    help="fusion: train on poses with Gaussian noise of up to SIGMA m (x, y) and SIGMA deg (yaw), "
                         "drawn per clip, as the benchmark's pose-noise test (default 0, as the paper)")
+    p.add_argument("--lovasz", type=_lovasz, default=0.0, metavar="W",
+                   help="fusion: add W x the Lovasz-softmax loss of the three map classes, a surrogate of the "
+                        "benchmark's IoU, to the cross-entropy (default 0, as the paper)")
     add_quiet(p)
 
 
-def _sigma(text: str) -> float:
-    import argparse
-    import math
+def _number_in(lo: float, hi: float):
+    """An argparse type: a finite number in [lo, hi]."""
 
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"a number expected, got {text!r}") from None
-    if not (math.isfinite(v) and 0 <= v <= 5):
-        raise argparse.ArgumentTypeError(f"must be between 0 and 5, got {text!r}")
-    return v
+    def parse(text: str) -> float:
+        import argparse
+        import math
+
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"a number expected, got {text!r}") from None
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise argparse.ArgumentTypeError(f"must be between {lo:g} and {hi:g}, got {text!r}")
+        return v
+
+    return parse
+
+
+_sigma = _number_in(0.0, 5.0)  # pose noise (m and degrees)
+_lovasz = _number_in(0.0, 100.0)  # weight of the Lovasz term
 
 
 def _weights(text: str) -> tuple[float, ...]:
@@ -82,8 +94,9 @@ def run(args) -> int:
 
     T.threads(args.threads)
     if args.stage == "frontend":
-        if args.ablation or args.frontend or args.class_weight or args.pose_noise or args.prior:
-            return _usage_error("--ablation, --frontend, --class-weight, --prior and --pose-noise belong to --stage fusion")
+        if args.ablation or args.frontend or args.class_weight or args.pose_noise or args.prior or args.lovasz:
+            return _usage_error("--ablation, --frontend, --class-weight, --prior, --pose-noise and --lovasz belong to "
+                                "--stage fusion")
         from ..nemo.frontend import frontend_preset
 
         cfg = frontend_preset(args.preset, full_grid=args.full_grid)
@@ -97,6 +110,6 @@ def run(args) -> int:
         res = T.train_fusion(args.dataset, frontend, args.out, preset=args.preset, ablation=args.ablation,
                              epochs=args.epochs, minutes=args.minutes, seed=args.seed, batch_size=args.batch_size or 1,
                              quiet=args.quiet, class_weight=args.class_weight, pose_noise=args.pose_noise,
-                             prior=args.prior, lr=args.lr or 1e-3)
+                             prior=args.prior, lr=args.lr or 1e-3, lovasz=args.lovasz)
     print(res.summary())
     return 0

@@ -60,7 +60,7 @@ from .config import NemoConfig, preset
 from .fusion import GaussianSmoother, HomoGridFusion
 from .lsa import LocalSpatialAttention
 
-__all__ = ["ClipOutput", "FuserBase", "NeMO", "StreamFuser", "clip_loss", "fuse_step", "unroll_clip"]
+__all__ = ["ClipOutput", "FuserBase", "NeMO", "StreamFuser", "clip_loss", "fuse_step", "lovasz_softmax", "unroll_clip"]
 
 
 # --------------------------------------------------------------------------- fuser protocol
@@ -223,18 +223,62 @@ def _masked_ce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, w
     return (ce * m).sum() / m.sum().clamp_min(1.0)
 
 
-def clip_loss(out: ClipOutput, target: torch.Tensor, supervision: str = "many_to_one", class_weight=None) -> torch.Tensor:
-    """Masked cross-entropy in the clip planes.
+def lovasz_softmax(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, classes=(1, 2, 3)) -> torch.Tensor:
+    """Lovasz-softmax loss (Berman et al., CVPR 2018): a convex surrogate of ``1 - IoU``.
+
+    For each class of ``classes`` present in the masked target, the cells'
+    errors ``|[target == c] - p_c|`` sorted in decreasing order are weighted by
+    the gradient of the Lovasz extension of the Jaccard loss; the result is the
+    mean over those classes (0 when none is present).  Computed over all masked
+    cells of the batch at once (the benchmark sums intersection and union over
+    the split, not per image).  The default classes are the three map classes
+    the benchmark scores (background is not).
+
+    ``logits`` (B, C, H, W), ``target`` (B, H, W) int64 class ids, ``mask`` (B, H, W) bool.
+    """
+    m = mask.reshape(-1).bool()
+    p = torch.softmax(logits, 1).permute(0, 2, 3, 1).reshape(-1, logits.shape[1])[m]
+    t = target.reshape(-1)[m]
+    losses = []
+    for c in classes:
+        fg = (t == c).to(p.dtype)
+        if fg.sum() == 0:
+            continue
+        err = (fg - p[:, c]).abs()
+        err_sorted, order = torch.sort(err, descending=True)
+        g = fg[order]
+        n_fg = g.sum()
+        inter = n_fg - g.cumsum(0)
+        union = n_fg + (1.0 - g).cumsum(0)
+        jac = 1.0 - inter / union
+        grad = torch.cat([jac[:1], jac[1:] - jac[:-1]])
+        losses.append(torch.dot(err_sorted, grad))
+    return torch.stack(losses).mean() if losses else logits.sum() * 0.0
+
+
+def _step_loss(logits, target, mask, class_weight, lovasz: float) -> torch.Tensor:
+    loss = _masked_ce(logits, target, mask, class_weight)
+    if lovasz > 0:
+        if target.dtype not in (torch.int64, torch.int32, torch.uint8):
+            raise ValueError("the Lovasz term needs int class-id targets")
+        loss = loss + float(lovasz) * lovasz_softmax(logits, target.long(), mask)
+    return loss
+
+
+def clip_loss(out: ClipOutput, target: torch.Tensor, supervision: str = "many_to_one", class_weight=None,
+              lovasz: float = 0.0) -> torch.Tensor:
+    """Masked cross-entropy in the clip planes, plus ``lovasz`` x :func:`lovasz_softmax`.
 
     ``target``: (B, Hp, Wp) int64 class ids, or (B, C, Hp, Wp) float masks
-    (one-hot / multi-hot, normalised per cell to a distribution).
+    (one-hot / multi-hot, normalised per cell to a distribution; cross-entropy only).
     """
     if supervision == "many_to_one":
-        return _masked_ce(out.logits, target, out.observed, class_weight)
+        return _step_loss(out.logits, target, out.observed, class_weight, lovasz)
     if out.step_logits is None:
         raise ValueError("many_to_many supervision needs forward_clip(..., keep_steps=True)")
     T = out.step_logits.shape[1]
-    return sum(_masked_ce(out.step_logits[:, t], target, out.step_masks[:, t], class_weight) for t in range(T)) / T
+    return sum(_step_loss(out.step_logits[:, t], target, out.step_masks[:, t], class_weight, lovasz)
+               for t in range(T)) / T
 
 
 # --------------------------------------------------------------------------- NeMO
@@ -315,9 +359,9 @@ class NeMO(FuserBase):
     def to_probs(self, state):
         return torch.softmax(state, 1)
 
-    def loss(self, out: ClipOutput, target: torch.Tensor, class_weight=None) -> torch.Tensor:
+    def loss(self, out: ClipOutput, target: torch.Tensor, class_weight=None, lovasz: float = 0.0) -> torch.Tensor:
         """:func:`clip_loss` with this config's supervision."""
-        return clip_loss(out, target, self.cfg.supervision, class_weight)
+        return clip_loss(out, target, self.cfg.supervision, class_weight, lovasz)
 
 
 # --------------------------------------------------------------------------- inference

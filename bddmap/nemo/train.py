@@ -366,7 +366,7 @@ def load_fusion(path, expected: NemoConfig | None = None) -> tuple[NeMO, dict]:
     return model, meta
 
 
-def _fusion_eval(model: NeMO, loader, grid, weight=None) -> tuple[float, dict]:
+def _fusion_eval(model: NeMO, loader, grid, weight=None, lovasz: float = 0.0) -> tuple[float, dict]:
     model.eval()
     tot, n = 0.0, 0
     inter, union = np.zeros(3), np.zeros(3)
@@ -374,7 +374,7 @@ def _fusion_eval(model: NeMO, loader, grid, weight=None) -> tuple[float, dict]:
         for batch, plane in loader:
             out = model.forward_clip(batch["bev"], batch["poses"], plane, grid, batch["mask"])
             B = len(batch["poses"])
-            tot += float(model.loss(out, batch["plane_target"], weight)) * B
+            tot += float(model.loss(out, batch["plane_target"], weight, lovasz)) * B
             n += B
             i, u = miou_counts(out.logits.argmax(1), batch["plane_target"], out.observed)
             inter += i
@@ -387,7 +387,8 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
                  cfg: NemoConfig | None = None, epochs: int | None = None, minutes: float | None = None, seed: int = 0,
                  batch_size: int = 1, lr: float = 1e-3, weight_decay: float = 1e-7, quiet: bool = False,
                  max_steps: int | None = None, plane: int | None = None,
-                 class_weight: tuple | None = None, pose_noise: float = 0.0, prior: str | None = None) -> TrainResult:
+                 class_weight: tuple | None = None, pose_noise: float = 0.0, prior: str | None = None,
+                 lovasz: float = 0.0) -> TrainResult:
     """Train NeMO on the training clips with a frozen frontend; returns a :class:`TrainResult`.
 
     ``frontend``: a frontend checkpoint (``bddmap train --stage frontend``), an
@@ -399,10 +400,14 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
     [0, sigma] per clip, while the ground truth stays where it is (the benchmark's
     noise model), so the fusion learns not to trust a single misplaced frame.
     ``prior`` (``none`` / ``overwrite`` / ``gated``) overrides the preset's ``NemoConfig.prior``.
+    ``lovasz`` (default 0 = the paper's cross-entropy alone) adds that weight times the
+    Lovasz-softmax loss of the three map classes (a surrogate of the benchmark's IoU).
     """
     t0 = time.perf_counter()
     if not (pose_noise >= 0 and math.isfinite(pose_noise)):
         raise ValueError(f"pose_noise must be >= 0, got {pose_noise}")
+    if not (lovasz >= 0 and math.isfinite(lovasz)):
+        raise ValueError(f"lovasz must be >= 0, got {lovasz}")
     data = dataset if isinstance(dataset, NemoData) else NemoData(dataset)
     if cfg is None:
         cfg = nemo_preset(preset)
@@ -457,7 +462,7 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
                  "plane": P, "frontend": finfo, "train_scenes": len(train_ids), "val_scenes": len(val_ids),
                  "train_clips": len(train_ds), "T": data.T, "D": data.D, "lr": lr, "weight_decay": weight_decay,
                  "batch_size": batch_size, "class_weight": None if weight is None else weight.tolist(),
-                 "pose_noise": float(pose_noise)}
+                 "pose_noise": float(pose_noise), "lovasz": float(lovasz)}
     best, best_epoch, history, train_loss, epoch = math.inf, 0, [], math.nan, 0
     model.train()
     while epoch < budget.epochs and not budget.out_of_time():
@@ -469,7 +474,7 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
             if pose_noise > 0:
                 poses = noisy_poses(poses, pose_noise, gen)
             out_c = model.forward_clip(batch["bev"], poses, plane_spec, grid, batch["mask"])
-            loss = model.loss(out_c, batch["plane_target"], weight)
+            loss = model.loss(out_c, batch["plane_target"], weight, lovasz)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -482,7 +487,7 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
                 break
         bar.close()
         train_loss = tot / max(n, 1)
-        val = _fusion_eval(model, val_loader, grid, weight) if val_loader is not None else (None, None)
+        val = _fusion_eval(model, val_loader, grid, weight, lovasz) if val_loader is not None else (None, None)
         best, best_epoch = _end_epoch(history, epoch, train_loss, val, best, best_epoch,
                                       lambda m: save_checkpoint(out, model, {**meta_base, **m}))
     return _result("fusion", out, data, epoch, budget, train_loss, history, best_epoch, t0,
