@@ -35,6 +35,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 from shapely.geometry import LineString, Polygon
 
+from bddmap.commands.train import lovasz_weight
+
 SCENARIOS = ("straight", "curve", "intersection", "mixed")
 
 
@@ -121,7 +123,7 @@ def main() -> int:
                          "HDMapNet does (the paper's setting; README, 'What the measurements say')")
     ap.add_argument("--prior", choices=("none", "overwrite", "gated"),
                     help="the fusion's prior (bddmap train --prior; default gated; the cpu preset's is overwrite)")
-    ap.add_argument("--lovasz", type=float,
+    ap.add_argument("--lovasz", type=lovasz_weight,
                     help="weight of the fusion's Lovasz-softmax term (bddmap train --lovasz; default 3; 0 = the "
                          "paper's cross-entropy alone)")
     args = ap.parse_args()
@@ -129,8 +131,6 @@ def main() -> int:
         ap.error("--prior and --lovasz belong to the fusion, which --skip-train does not train")
     args.prior = args.prior or "gated"
     args.lovasz = 3.0 if args.lovasz is None else args.lovasz
-    if not 0.0 <= args.lovasz <= 100.0:  # NaN fails too; bddmap train's range, checked before hours of work
-        ap.error(f"--lovasz must be between 0 and 100, got {args.lovasz}")
     if args.full:
         args.duration, args.size = 40.0, "1280x720"
     t0 = time.time()

@@ -62,13 +62,17 @@ def fraction(text: str) -> float:
     return v
 
 
-def bounded_float(lo: float, hi: float, unit: str):
-    """An argparse type: a number in [lo, hi] (what the quantity can physically be)."""
+def bounded_float(lo: float, hi: float, unit: str = ""):
+    """An argparse type: a finite number in [lo, hi] (what the quantity can physically be)."""
 
     def parse(text: str) -> float:
-        v = positive_float(text)
-        if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"must be between {lo:g} and {hi:g} {unit}, got {text!r}")
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not lo <= v <= hi:  # NaN fails too
+            raise argparse.ArgumentTypeError(f"must be between {lo:g} and {hi:g}{' ' + unit if unit else ''}, "
+                                             f"got {text!r}")
         return v
 
     return parse

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..nemo.config import ABLATIONS
-from .common import add_quiet, positive_float, positive_int, usage_error
+from .common import add_quiet, bounded_float, positive_float, positive_int, usage_error
 
 HELP = "train the PV-to-BEV frontend (single frames) or NeMO's fusion (T-frame clips) on a dataset folder"
 
@@ -45,32 +45,14 @@ def add_arguments(p) -> None:
     p.add_argument("--pose-noise", type=_sigma, default=0.0, metavar="SIGMA",
                    help="fusion: train on poses with Gaussian noise of up to SIGMA m (x, y) and SIGMA deg (yaw), "
                         "drawn per clip, as the benchmark's pose-noise test (default 0, as the paper)")
-    p.add_argument("--lovasz", type=_lovasz, default=0.0, metavar="W",
+    p.add_argument("--lovasz", type=lovasz_weight, default=0.0, metavar="W",
                    help="fusion: add W x the Lovasz-softmax loss of the three map classes, a surrogate of the "
                         "benchmark's IoU, to the cross-entropy (default 0, as the paper)")
     add_quiet(p)
 
 
-def _number_in(lo: float, hi: float):
-    """An argparse type: a finite number in [lo, hi]."""
-
-    def parse(text: str) -> float:
-        import argparse
-        import math
-
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"a number expected, got {text!r}") from None
-        if not (math.isfinite(v) and lo <= v <= hi):
-            raise argparse.ArgumentTypeError(f"must be between {lo:g} and {hi:g}, got {text!r}")
-        return v
-
-    return parse
-
-
-_sigma = _number_in(0.0, 5.0)  # pose noise (m and degrees)
-_lovasz = _number_in(0.0, 100.0)  # weight of the Lovasz term
+_sigma = bounded_float(0.0, 5.0)  # pose noise (m and degrees)
+lovasz_weight = bounded_float(0.0, 100.0)  # weight of the Lovasz term (also scripts/make_synth_dataset.py)
 
 
 def _weights(text: str) -> tuple[float, ...]:
