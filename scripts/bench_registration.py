@@ -14,6 +14,12 @@ On a benchmark's saved predictions (one split):
    agreement falls off most sharply along the track (a crossing, a stop line) and for the others.
 
     .venv/bin/python scripts/bench_registration.py DATASET [--predictions DIR] [--split val] [--noise 0,0.5]
+        [--neighbours 3[,K...]] [--poses-only]
+
+``--neighbours``: the pose error of 1 for each number of predecessors every frame is registered
+against (``refine_trajectory(..., neighbours=K)``; the benchmark's is 3); 2 and 3 use the first.
+``--poses-only``: only 1 (to compare settings quickly, e.g. on the train split's predictions of
+``bddmap benchmark --split train --out DIR``).
 """
 
 from __future__ import annotations
@@ -104,7 +110,15 @@ def main() -> int:
     ap.add_argument("--split", default="val")
     ap.add_argument("--noise", default="0,0.5")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--neighbours", default="3", help="comma-separated numbers of predecessors (default 3)")
+    ap.add_argument("--poses-only", action="store_true", help="only the pose-error table")
     args = ap.parse_args()
+    try:
+        ks = [int(k) for k in args.neighbours.split(",")]
+        if min(ks) < 1:
+            raise ValueError
+    except ValueError:
+        ap.error(f"--neighbours: positive integers separated by commas, not {args.neighbours!r}")
     torch.set_num_threads(1)
     pred = args.predictions or args.dataset / "benchmark" / "predictions"
     levels = [float(x) for x in args.noise.split(",")]
@@ -117,25 +131,29 @@ def main() -> int:
     print(f"{len(ids)} {args.split} scenes, {sum(len(p) for p, _ in scenes)} frames\n")
     print("| noise | poses | along RMS | along median | across RMS | across median | s per frame |")
     print("|---|---|---|---|---|---|---|")
+    n = sum(len(p) for p, _ in scenes)
     for lv in levels:
-        before, after, t = [], [], 0.0
-        for p, _ in scenes:
-            noisy = bm.pose_noise(p.poses, lv, bm._noise_rng(args.seed, p.clip_id, lv))
-            t0 = time.perf_counter()
-            ref, _ = refine_trajectory(p.probs, p.mask, noisy, p.bev_grid, Registration())
-            t += time.perf_counter() - t0
-            before.append(ego_errors(noisy, p.poses))
-            after.append(ego_errors(ref, p.poses))
-        n = sum(len(p) for p, _ in scenes)
-        for name, e in (("measured", np.concatenate(before)), ("refined", np.concatenate(after))):
+        noisy = [bm.pose_noise(p.poses, lv, bm._noise_rng(args.seed, p.clip_id, lv)) for p, _ in scenes]
+        rows = [("measured", np.concatenate([ego_errors(q, p.poses) for q, (p, _) in zip(noisy, scenes)]), None)]
+        for k in ks:
+            after, t = [], 0.0
+            for q, (p, _) in zip(noisy, scenes):
+                t0 = time.perf_counter()
+                ref, _ = refine_trajectory(p.probs, p.mask, q, p.bev_grid, Registration(), neighbours=k)
+                t += time.perf_counter() - t0
+                after.append(ego_errors(ref, p.poses))
+            rows.append(("refined" if ks == [3] else f"refined, {k} neighbours", np.concatenate(after), t))
+        for name, e, t in rows:
             rms, med = np.sqrt((e**2).mean(0)), np.median(np.abs(e), 0)
-            cost = f"{t / n:.3f}" if name == "refined" else ""
+            cost = "" if t is None else f"{t / n:.3f}"
             print(f"| {lv:g} | {name} | {rms[0]:.3f} | {med[0]:.3f} | {rms[1]:.3f} | {med[1]:.3f} | {cost} |")
+    if args.poses_only:
+        return 0
 
     top = max(levels)
-    rows = np.concatenate([pair_measurements(p, bm.pose_noise(p.poses, top, bm._noise_rng(args.seed, p.clip_id, top)))
-                           for p, _ in scenes])
-    print(f"\nWhat the frame pairs measure at noise {top:g} (each frame against each of its 3 predecessors "
+    rows = np.concatenate([pair_measurements(p, bm.pose_noise(p.poses, top, bm._noise_rng(args.seed, p.clip_id, top)),
+                                             ks[0]) for p, _ in scenes])
+    print(f"\nWhat the frame pairs measure at noise {top:g} (each frame against each of its {ks[0]} predecessors "
           "alone): slope of the measured offset on the true one (1 = unbiased, 0 = no information) and the "
           "RMS error, by how sharply the agreement falls off along the track:\n")
     print("| pairs | n | along slope | along RMS error | across slope | across RMS error |")

@@ -17,8 +17,9 @@
 
     .venv/bin/python scripts/make_synth_dataset.py --out runs/synth [--train 40 --val 8] [--full]
 
-Defaults: 40 training + 8 validation scenes of 20 s at 640x360 (39 min
-here with the default time budgets); ``--full`` makes BDD-sized clips (40 s at
+Defaults: 40 training + 8 validation scenes of 20 s at 640x360, frontend 12 min and fusion
+30 min of training (from scratch 39 min here with a 15-minute fusion, so about 54 min; 36 min with
+``--keep-frontend``); ``--full`` makes BDD-sized clips (40 s at
 1280x720).  Every step is resumable: rerunning skips what is up to date.
 """
 
@@ -35,6 +36,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from shapely.geometry import LineString, Polygon
 
+from bddmap.clipdir import ClipDir
 from bddmap.commands.train import lovasz_weight
 
 SCENARIOS = ("straight", "curve", "intersection", "mixed")
@@ -54,7 +56,6 @@ def sh(*args, quiet=False):
 def truth_on_estimated_map(truth_dir: Path, clip_dir: Path) -> int:
     """Write the clip's annotation.json: the true map as drawn on its pixel map (see module doc)."""
     from bddmap.annotation import Annotation, Element, load_annotation, save_annotation
-    from bddmap.clipdir import ClipDir
     from bddmap.geometry import inverse, transform_points, world_from_ego
     from bddmap.trajectory import load_trajectory
 
@@ -103,7 +104,9 @@ def main() -> int:
     ap.add_argument("--size", default="640x360")
     ap.add_argument("--full", action="store_true", help="BDD-sized clips: 40 s at 1280x720")
     ap.add_argument("--frontend-minutes", type=float, default=12.0)
-    ap.add_argument("--fusion-minutes", type=float, default=15.0)
+    ap.add_argument("--fusion-minutes", type=float, default=30.0,
+                    help="the fusion's training budget (default 30; 15 gave 2.7 points over Overwrite "
+                         "instead of 3.3, README)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--noise", default="0,0.1,0.5")
@@ -111,7 +114,8 @@ def main() -> int:
                     help="fusion cross-entropy class weights (as the frontend's; the paper uses none)")
     ap.add_argument("--pose-noise", type=float, default=0.0,
                     help="fusion training pose-noise augmentation sigma (bddmap train --pose-noise; default 0 as the "
-                         "paper; 0.5 gains ~1.5 points at benchmark noise 0.5 and loses up to 2 at noise 0)")
+                         "paper; 0.5 gains 2.4 points at benchmark noise 0.5 unregistered, loses 2.4 at noise 0 "
+                         "and gains nothing with --register: README)")
     ap.add_argument("--keep-frontend", action="store_true",
                     help="reuse DATASET/checkpoints/frontend.pt when it exists (train only the fusion)")
     ap.add_argument("--skip-train", action="store_true", help="only Overwrite and Maxpool (no NeMO) in the benchmark")
@@ -153,11 +157,14 @@ def main() -> int:
        "--val-fraction", f"{val_fraction:.6f}", "--quiet")
     print((ds / "summary.md").read_text())
     idx = json.loads((ds / "index.json").read_text())
-    n_ann = 0
+    n_ann = n_kept = 0
     for row in idx["clips"]:
         if row["status"] == "accepted":
-            n_ann += truth_on_estimated_map(src / "truth" / row["clip_id"], ds / "clips" / row["clip_id"]) > 0
-    print(f"annotations from the truth written for {n_ann} clips")
+            if ClipDir(ds / "clips" / row["clip_id"]).exists("annotation"):
+                n_kept += 1  # a person's (or an earlier run's) annotation is never overwritten
+            else:
+                n_ann += truth_on_estimated_map(src / "truth" / row["clip_id"], ds / "clips" / row["clip_id"]) > 0
+    print(f"annotations from the truth written for {n_ann} clips; {n_kept} clips kept the annotation they had")
     methods = "overwrite,maxpool"
     extra = []
     frontend = ds / "checkpoints" / "frontend.pt"
