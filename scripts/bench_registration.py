@@ -17,9 +17,9 @@ On a benchmark's saved predictions (one split):
         [--neighbours 3[,K...]] [--poses-only]
 
 ``--neighbours``: the pose error of 1 for each number of predecessors every frame is registered
-against (``refine_trajectory(..., neighbours=K)``; the benchmark's is 3); 2 and 3 use the first.
-``--poses-only``: only 1 (to compare settings quickly, e.g. on the train split's predictions of
-``bddmap benchmark --split train --out DIR``).
+against (``refine_trajectory(..., neighbours=K)``; the benchmark's is 3); 3 uses the first.
+``--poses-only``: only 1 (to compare settings quickly, e.g. on the train split's predictions:
+``bddmap benchmark DATASET --split train --out D`` writes them to ``D/predictions``).
 """
 
 from __future__ import annotations
