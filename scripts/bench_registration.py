@@ -128,13 +128,13 @@ def main() -> int:
         p = bm.read_bev_predictions(pred / f"{cid}.npz", cid)
         scenes.append((p, load_annotation(ground_truth_path(pred, cid, args.dataset))))
 
-    print(f"{len(ids)} {args.split} scenes, {sum(len(p) for p, _ in scenes)} frames\n")
+    n = sum(len(p) for p, _ in scenes)
+    print(f"{len(ids)} {args.split} scenes, {n} frames\n")
     print("| noise | poses | along RMS | along median | across RMS | across median | s per frame |")
     print("|---|---|---|---|---|---|---|")
-    n = sum(len(p) for p, _ in scenes)
     for lv in levels:
         noisy = [bm.pose_noise(p.poses, lv, bm._noise_rng(args.seed, p.clip_id, lv)) for p, _ in scenes]
-        rows = [("measured", np.concatenate([ego_errors(q, p.poses) for q, (p, _) in zip(noisy, scenes)]), None)]
+        table = [("measured", np.concatenate([ego_errors(q, p.poses) for q, (p, _) in zip(noisy, scenes)]), None)]
         for k in ks:
             after, t = [], 0.0
             for q, (p, _) in zip(noisy, scenes):
@@ -142,8 +142,8 @@ def main() -> int:
                 ref, _ = refine_trajectory(p.probs, p.mask, q, p.bev_grid, Registration(), neighbours=k)
                 t += time.perf_counter() - t0
                 after.append(ego_errors(ref, p.poses))
-            rows.append(("refined" if ks == [3] else f"refined, {k} neighbours", np.concatenate(after), t))
-        for name, e, t in rows:
+            table.append((f"refined, {k} neighbours", np.concatenate(after), t))
+        for name, e, t in table:
             rms, med = np.sqrt((e**2).mean(0)), np.median(np.abs(e), 0)
             cost = "" if t is None else f"{t / n:.3f}"
             print(f"| {lv:g} | {name} | {rms[0]:.3f} | {med[0]:.3f} | {rms[1]:.3f} | {med[1]:.3f} | {cost} |")

@@ -36,7 +36,6 @@ import numpy as np
 from scipy.spatial import cKDTree
 from shapely.geometry import LineString, Polygon
 
-from bddmap.clipdir import ClipDir
 from bddmap.commands.train import lovasz_weight
 
 SCENARIOS = ("straight", "curve", "intersection", "mixed")
@@ -53,15 +52,17 @@ def sh(*args, quiet=False):
     return r.stdout
 
 
-def truth_on_estimated_map(truth_dir: Path, clip_dir: Path) -> int:
-    """Write the clip's annotation.json: the true map as drawn on its pixel map (see module doc)."""
+def truth_on_estimated_map(truth_dir: Path, clip_dir: Path) -> int | None:
+    """Write the clip's annotation.json: the true map as drawn on its pixel map (see module doc).
+    Returns the number of elements written, or None when the clip already has an annotation."""
     from bddmap.annotation import Annotation, Element, load_annotation, save_annotation
+    from bddmap.clipdir import ClipDir
     from bddmap.geometry import inverse, transform_points, world_from_ego
     from bddmap.trajectory import load_trajectory
 
     clip = ClipDir(clip_dir)
     if clip.exists("annotation"):
-        return 0  # a person's (or an earlier run's) annotation is never overwritten
+        return None  # a person's (or an earlier run's) annotation is never overwritten
     truth = load_annotation(truth_dir / "map.json")
     P = json.loads((truth_dir / "poses.json").read_text())
     true_poses = np.array([[f["x"], f["y"], f["yaw"]] for f in P["frames"]])
@@ -160,10 +161,9 @@ def main() -> int:
     n_ann = n_kept = 0
     for row in idx["clips"]:
         if row["status"] == "accepted":
-            if ClipDir(ds / "clips" / row["clip_id"]).exists("annotation"):
-                n_kept += 1  # a person's (or an earlier run's) annotation is never overwritten
-            else:
-                n_ann += truth_on_estimated_map(src / "truth" / row["clip_id"], ds / "clips" / row["clip_id"]) > 0
+            n = truth_on_estimated_map(src / "truth" / row["clip_id"], ds / "clips" / row["clip_id"])
+            n_kept += n is None
+            n_ann += bool(n)
     print(f"annotations from the truth written for {n_ann} clips; {n_kept} clips kept the annotation they had")
     methods = "overwrite,maxpool"
     extra = []
