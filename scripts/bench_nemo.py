@@ -15,9 +15,11 @@ holds both maps; tracemalloc reports the peak of Python-level allocations
 Also times training iterations of the ``cpu`` preset (forward_clip + loss +
 backward + Adam on B = 2 clips of T = 4 frames) for the paper's geometry
 (bev 200 x 200 @ 0.15 m, 256 x 256 plane) and a CPU one (100 x 100 @ 0.3 m,
-128 x 128 plane).
+128 x 128 plane), with training's CPU kernels (``bddmap.nemo.fusion.FAST_TRAINING``:
+the unrolled LSTM, channels-last convolutions) and with the reference ones
+(``nn.LSTM``, contiguous convolutions), alternating, and prints the speed-up.
 
-    .venv/bin/python scripts/bench_nemo.py [--frames N] [--json OUT]
+    .venv/bin/python scripts/bench_nemo.py [--frames N] [--json OUT] [--no-train | --train-only]
 """
 
 from __future__ import annotations
@@ -100,7 +102,10 @@ def run_case(fuser_name: str, sizes: list[int], frames: int, warmup: int) -> dic
     }
 
 
-def run_train_case(rows: int, res: float, plane: int) -> dict:
+def run_train_case(rows: int, res: float, plane: int, fast: bool = True) -> dict:
+    from bddmap.nemo import fusion
+
+    fusion.FAST_TRAINING = fast
     torch.set_num_threads(2)
     torch.manual_seed(0)
     grid = BevGrid(rows=rows, cols=rows, resolution=res)
@@ -123,7 +128,7 @@ def run_train_case(rows: int, res: float, plane: int) -> dict:
         wall.append(time.perf_counter() - t)
         cpu.append(time.process_time() - tc)
     return {"case": f"nemo-cpu train iteration, B=2 T=4, bev {rows}x{rows} @ {res} m, plane {plane}x{plane}",
-            "min_wall_s": min(wall), "min_cpu_s": min(cpu),
+            "kernels": "fast" if fast else "reference", "min_wall_s": min(wall), "min_cpu_s": min(cpu),
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}  # fmt: skip
 
 
@@ -138,22 +143,27 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="also write the results here")
     ap.add_argument("--only", nargs="*", choices=list(FUSERS), help="fusers to run (default: all)")
     ap.add_argument("--no-train", action="store_true", help="skip the training-iteration timings")
+    ap.add_argument("--train-only", action="store_true", help="only the training-iteration timings")
     ap.add_argument("--case", metavar="FUSER", help=argparse.SUPPRESS)
-    ap.add_argument("--train-case", nargs=3, metavar=("ROWS", "RES", "PLANE"), help=argparse.SUPPRESS)
+    ap.add_argument("--train-case", nargs=4, metavar=("ROWS", "RES", "PLANE", "KERNELS"), help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.train_only and (a.no_train or a.only):
+        ap.error("--train-only excludes --no-train and --only")
     if a.case:
         paper = a.case == "nemo-paper"
         print(json.dumps(run_case(a.case, [512, 4096], 5 if paper else a.frames, 1 if paper else 3)))
         return
     if a.train_case:
-        print(json.dumps(run_train_case(int(a.train_case[0]), float(a.train_case[1]), int(a.train_case[2]))))
+        print(json.dumps(run_train_case(int(a.train_case[0]), float(a.train_case[1]), int(a.train_case[2]),
+                                        a.train_case[3] == "fast")))
         return
 
     print(f"torch {torch.__version__}, 2 threads, bev {GRID.rows}x{GRID.cols} @ {GRID.resolution} m; "
           f"load average at start {os.getloadavg()[0]:.1f}", flush=True)  # fmt: skip
     results = []
-    print(f"{'fuser':<11} {'map cells':>10} {'tiles':>6} {'map MiB':>8} {'ms/frame':>9} {'min ms':>7} {'cpu ms':>7} {'fps':>6}")
-    for name in a.only or list(FUSERS):
+    if not a.train_only:
+        print(f"{'fuser':<11} {'map cells':>10} {'tiles':>6} {'map MiB':>8} {'ms/frame':>9} {'min ms':>7} {'cpu ms':>7} {'fps':>6}")
+    for name in [] if a.train_only else a.only or list(FUSERS):
         r = subprocess_case(["--case", name, "--frames", str(a.frames)])
         results.append(r)
         for c, v in r["sizes"].items():
@@ -168,10 +178,18 @@ def main() -> None:
               f"Python peak {r['py_peak_mib']:.1f} MiB", flush=True)  # fmt: skip
     if not a.no_train:
         for args in (["200", "0.15", "256"], ["100", "0.3", "128"]):
-            tr = subprocess_case(["--train-case", *args])
-            results.append(tr)
-            print(f"{tr['case']}: {tr['min_wall_s']:.2f} s wall ({tr['min_cpu_s']:.2f} s cpu), "
-                  f"peak RSS {tr['peak_rss_mib']:.0f} MiB", flush=True)  # fmt: skip
+            best = {}
+            for _ in range(2):  # alternating, so that load from other processes hits both kernels alike
+                for kernels in ("reference", "fast"):
+                    tr = subprocess_case(["--train-case", *args, kernels])
+                    if kernels not in best or tr["min_wall_s"] < best[kernels]["min_wall_s"]:
+                        best[kernels] = tr
+            for tr in best.values():
+                results.append(tr)
+                print(f"{tr['case']}, {tr['kernels']} kernels: {tr['min_wall_s']:.2f} s wall ({tr['min_cpu_s']:.2f} s cpu), "
+                      f"peak RSS {tr['peak_rss_mib']:.0f} MiB", flush=True)  # fmt: skip
+            print(f"  training kernels speed-up: {best['reference']['min_wall_s'] / best['fast']['min_wall_s']:.2f}x wall",
+                  flush=True)
     print(f"load average at end {os.getloadavg()[0]:.1f} (other processes on this machine inflate wall and cpu times)")
     if a.json:
         a.json.write_text(json.dumps(results, indent=1))

@@ -10,17 +10,17 @@
    accordingly (into the ego frame of the nearest true pose, back out with that
    frame's estimated pose) and written as the clip's ``annotation.json``.  The
    per-frame ground truth in the ego grid is then the truth itself.
-4. ``bddmap train --stage frontend --augment`` and ``--stage fusion`` (cpu preset, the gated prior, the
-   Lovasz term, class weights 1,3,3,3), with time budgets.
+4. ``bddmap train --stage frontend --augment`` (a time budget) and ``--stage fusion`` (cpu preset, the
+   gated prior, the Lovasz term, class weights 1,3,3,3; an epoch budget, 2 threads).
 5. ``bddmap benchmark --register`` on the val split: Overwrite, Maxpool, NeMO at pose noise 0, 0.1,
    0.5, each also at the poses refined by frame-to-frame registration (rows "+ reg").
 
     .venv/bin/python scripts/make_synth_dataset.py --out runs/synth [--train 40 --val 8] [--full]
 
 Defaults: 40 training + 8 validation scenes of 20 s at 640x360, frontend 12 min and fusion
-30 min of training (from scratch 39 min here with a 15-minute fusion, so about 54 min; a rerun with
-``--keep-frontend``, which reuses the clips too, 36 min); ``--full`` makes BDD-sized clips (40 s at
-1280x720).  Every step is resumable: rerunning skips what is up to date.
+8 epochs (25 min here) of training (from scratch 39 min here with a 15-minute fusion, so about 49 min;
+a rerun with ``--keep-frontend``, which reuses the clips too, 27 min); ``--full`` makes BDD-sized clips
+(40 s at 1280x720).  Every step is resumable: rerunning skips what is up to date.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from shapely.geometry import LineString, Polygon
 
+from bddmap.commands.common import positive_float, positive_int
 from bddmap.commands.train import lovasz_weight
 
 SCENARIOS = ("straight", "curve", "intersection", "mixed")
@@ -105,9 +106,13 @@ def main() -> int:
     ap.add_argument("--size", default="640x360")
     ap.add_argument("--full", action="store_true", help="BDD-sized clips: 40 s at 1280x720")
     ap.add_argument("--frontend-minutes", type=float, default=12.0)
-    ap.add_argument("--fusion-minutes", type=float, default=30.0,
-                    help="the fusion's training budget (default 30; 15 gave 2.7 points over Overwrite "
-                         "instead of 3.3, README)")
+    budget = ap.add_mutually_exclusive_group()
+    budget.add_argument("--fusion-epochs", type=positive_int,
+                        help="the fusion's training budget in epochs (default 8, about 25 min here; an epoch "
+                             "budget makes the run repeatable for a seed, whatever the machine's load)")
+    budget.add_argument("--fusion-minutes", type=positive_float,
+                        help="a wall-clock budget for the fusion instead of --fusion-epochs")
+    ap.add_argument("--fusion-threads", type=positive_int, default=2, help="torch threads of the fusion training (default 2)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--noise", default="0,0.1,0.5")
@@ -132,6 +137,8 @@ def main() -> int:
                     help="weight of the fusion's Lovasz-softmax term (bddmap train --lovasz; default 3; 0 = the "
                          "paper's cross-entropy alone)")
     args = ap.parse_args()
+    if args.fusion_epochs is None and args.fusion_minutes is None:
+        args.fusion_epochs = 8
     if args.skip_train and (args.prior or args.lovasz is not None):
         ap.error("--prior and --lovasz belong to the fusion, which --skip-train does not train")
     args.prior = args.prior or "gated"
@@ -179,7 +186,9 @@ def main() -> int:
         sh("train", ds, "--stage", "frontend", "--minutes", args.frontend_minutes, "--threads", 1,
            *([] if args.no_augment else ["--augment"]), *(["--full-grid"] if args.full_grid else []), "--quiet")
     if not args.skip_train:
-        sh("train", ds, "--stage", "fusion", "--minutes", args.fusion_minutes, "--threads", 1,
+        budget = (["--minutes", args.fusion_minutes] if args.fusion_minutes is not None
+                  else ["--epochs", args.fusion_epochs])
+        sh("train", ds, "--stage", "fusion", *budget, "--threads", args.fusion_threads,
            "--class-weight", args.class_weight, "--pose-noise", args.pose_noise,
            "--prior", args.prior, "--lovasz", args.lovasz, "--quiet")
         methods += ",nemo"

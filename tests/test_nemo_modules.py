@@ -108,6 +108,53 @@ def test_fast_maxpool_matches_maxpool2d():
     assert torch.equal(y.detach(), torch.nn.MaxPool2d(3, 1, 1)(x)) and xg.grad is not None
 
 
+@pytest.mark.parametrize("steps", [1, 2, 3])
+def test_unrolled_bilstm_matches_nn_lstm_values_and_gradients(steps):
+    torch.manual_seed(0)
+    lstm = torch.nn.LSTM(5, 7, batch_first=True, bidirectional=True)
+    x = torch.randn(11, steps, 5, requires_grad=True)
+    y, (h, _) = lstm(x)
+    gy, gh = torch.randn_like(y), torch.randn_like(h)
+    ref = torch.autograd.grad((y * gy).sum() + (h * gh).sum(), [x, *lstm.parameters()])
+    y2, h2 = fusion.bilstm_unrolled(lstm, x)
+    assert y2.shape == y.shape and h2.shape == h.shape
+    assert torch.allclose(y2, y, atol=1e-6) and torch.allclose(h2, h, atol=1e-6)
+    got = torch.autograd.grad((y2 * gy).sum() + (h2 * gh).sum(), [x, *lstm.parameters()], allow_unused=True,
+                              materialize_grads=True)  # one step: the recurrent weights are unused (zero grads)
+    for a, b in zip(got, ref):
+        assert torch.allclose(a, b, atol=1e-5)
+    with pytest.raises(ValueError, match="bidirectional"):
+        fusion.bilstm_unrolled(torch.nn.LSTM(5, 7, batch_first=True), x)
+
+
+def test_fast_training_kernels_give_the_reference_loss_and_gradients(monkeypatch):
+    """Training's unrolled LSTM and channels-last convolutions against nn.LSTM and contiguous ones."""
+    torch.manual_seed(0)
+    f = HomoGridFusion(preset("cpu")).train()
+    seq, cells = torch.rand(2, 2, 5, 12, 13), torch.rand(2, 12, 13) > 0.3
+    calls = []
+    unrolled = fusion.bilstm_unrolled
+    monkeypatch.setattr(fusion, "bilstm_unrolled", lambda *a: calls.append(1) or unrolled(*a))
+    runs = []
+    for fast in (True, False):
+        monkeypatch.setattr(fusion, "FAST_TRAINING", fast)
+        f.zero_grad()
+        n = len(calls)
+        out = f(seq, cells)
+        assert len(calls) - n == (2 if fast else 0)  # both LSTM blocks unrolled, or neither
+        (out**2).sum().backward()
+        runs.append((out.detach(), [p.grad.clone() for p in f.parameters()]))
+    monkeypatch.setattr(fusion, "FAST_TRAINING", True)
+    with torch.no_grad():
+        n = len(calls)
+        f(seq, cells)
+        assert len(calls) == n  # inference keeps nn.LSTM
+    (o1, g1), (o2, g2) = runs
+    assert torch.allclose(o1, o2, atol=1e-5)
+    assert all(torch.allclose(a, b, rtol=1e-4, atol=1e-4) for a, b in zip(g1, g2))
+    assert any(float(g.abs().sum()) > 0 for g in g1)
+
+
 def test_gaussian_smoother():
     s = GaussianSmoother(7, 5.0)
     assert s.weight.shape == (1, 1, 7, 7) and torch.isclose(s.weight.sum(), torch.tensor(1.0))

@@ -40,7 +40,11 @@ import torch.nn.functional as F
 
 from .config import NemoConfig
 
-__all__ = ["GaussianSmoother", "HomoGridFusion", "MaxPool3x3"]
+__all__ = ["GaussianSmoother", "HomoGridFusion", "MaxPool3x3", "bilstm_unrolled"]
+
+#: the faster CPU kernels (:func:`bilstm_unrolled` in training, channels-last convolutions always); False
+#: restores ``nn.LSTM`` and contiguous convolutions, for ``scripts/bench_nemo.py``'s side-by-side timing
+FAST_TRAINING = True
 
 
 class GaussianSmoother(nn.Module):
@@ -84,11 +88,43 @@ class MaxPool3x3(nn.Module):
         return torch.maximum(torch.maximum(h[..., :-2, :], h[..., 1:-1, :]), h[..., 2:, :])
 
 
+def bilstm_unrolled(lstm: nn.LSTM, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``lstm(x)`` of a one-layer, bidirectional, batch-first ``nn.LSTM``, written out step by step
+    from its own weights: ``(y (N, S, 2 hidden), h_n (2, N, hidden))``, the same values to float
+    rounding.
+
+    Training uses it: on CPU the backward of ``nn.LSTM``'s oneDNN kernel is about twice as slow
+    as this graph of matrix products for the short sequences and many cells of the fusion
+    (``scripts/bench_nemo.py --train-only``); inference, and training on a GPU, keep ``nn.LSTM``
+    (its forward is the faster; cuDNN's kernels are another matter).
+    Zero initial states, so the first step of each direction skips the recurrent product.
+    """
+    if lstm.num_layers != 1 or not lstm.bidirectional or not lstm.batch_first or not lstm.bias or lstm.proj_size:
+        raise ValueError("bilstm_unrolled: a one-layer, bidirectional, batch-first LSTM with biases")
+    ys, last = [], []
+    for sfx, backwards in (("", False), ("_reverse", True)):
+        b = getattr(lstm, "bias_ih_l0" + sfx) + getattr(lstm, "bias_hh_l0" + sfx)
+        gx = F.linear(x, getattr(lstm, "weight_ih_l0" + sfx), b).unbind(1)  # S x (N, 4H); unbind's backward is one stack
+        w_hh = getattr(lstm, "weight_hh_l0" + sfx)
+        h = c = None
+        out = [None] * len(gx)
+        for t in (reversed(range(len(gx))) if backwards else range(len(gx))):
+            g = gx[t] if h is None else gx[t] + F.linear(h, w_hh)
+            i, f, gg, o = g.chunk(4, 1)  # PyTorch's gate order
+            c = torch.sigmoid(i) * torch.tanh(gg) if c is None else torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(gg)
+            h = torch.sigmoid(o) * torch.tanh(c)
+            out[t] = h
+        ys.append(torch.stack(out, 1))
+        last.append(h)
+    return torch.cat(ys, 2), torch.stack(last, 0)
+
+
 class _BiLSTMBlock(nn.Module):
     """Bidirectional LSTM followed by an MLP.
 
     ``summary=False``: per step, (N, S, in) -> (N, S, out).
     ``summary=True``: on the final states of both directions, (N, S, in) -> (N, out).
+    With autograd on, on CPU, the LSTM runs as :func:`bilstm_unrolled` (same weights, faster backward).
     """
 
     def __init__(self, n_in: int, hidden: int, mlp_hidden: int, n_out: int, summary: bool = False):
@@ -98,7 +134,10 @@ class _BiLSTMBlock(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(2 * hidden, mlp_hidden), nn.ReLU(), nn.Linear(mlp_hidden, n_out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y, (h_n, _) = self.lstm(x)
+        if torch.is_grad_enabled() and FAST_TRAINING and x.device.type == "cpu":
+            y, h_n = bilstm_unrolled(self.lstm, x)
+        else:
+            y, (h_n, _) = self.lstm(x)
         if self.summary:  # h_n: (2, N, hidden) = forward after the last step, backward after the first
             return self.mlp(torch.cat([h_n[0], h_n[1]], dim=-1))
         return self.mlp(y)
@@ -147,8 +186,8 @@ class HomoGridFusion(nn.Module):
     def forward(self, seq: torch.Tensor, cells: torch.Tensor | None = None) -> torch.Tensor:
         B, S, C, H, W = seq.shape
         x = seq.reshape(B * S, C, H, W)
-        if self.convs is not None:
-            x = self.convs(x)
+        if self.convs is not None:  # channels-last: on CPU a training step of the convolutions is 2x faster
+            x = self.convs(x.contiguous(memory_format=torch.channels_last) if FAST_TRAINING else x)
         Cf = x.shape[1]
         x = x.reshape(B, S, Cf, H, W).permute(0, 3, 4, 1, 2).reshape(B * H * W, S, Cf)  # cells are the batch
         if cells is None:
