@@ -163,19 +163,19 @@ def main() -> None:
     results = []
     if not a.train_only:
         print(f"{'fuser':<11} {'map cells':>10} {'tiles':>6} {'map MiB':>8} {'ms/frame':>9} {'min ms':>7} {'cpu ms':>7} {'fps':>6}")
-    for name in [] if a.train_only else a.only or list(FUSERS):
-        r = subprocess_case(["--case", name, "--frames", str(a.frames)])
-        results.append(r)
-        for c, v in r["sizes"].items():
-            print(f"{name:<11} {c:>5}x{c:<4} {v['tiles']:>6} {v['map_mib']:>8.1f} {1e3 * v['median_wall_s']:>9.1f} "
-                  f"{1e3 * v['min_wall_s']:>7.1f} {1e3 * v['median_cpu_s']:>7.1f} {1 / v['median_wall_s']:>6.2f}")  # fmt: skip
-        small, big = r["sizes"]["512"], r["sizes"]["4096"]
-        r["ratio_4096_over_512"] = ratio = big["median_wall_s"] / small["median_wall_s"]
-        r["ratio_min"] = big["min_wall_s"] / small["min_wall_s"]
-        r["ratio_cpu"] = big["median_cpu_s"] / small["median_cpu_s"]
-        print(f"{name:<11} ratio 4096/512: median wall {ratio:.3f}, min wall {r['ratio_min']:.3f}, "
-              f"median cpu {r['ratio_cpu']:.3f} (target <= 1.15); peak RSS {r['peak_rss_mib']:.0f} MiB with both maps, "
-              f"Python peak {r['py_peak_mib']:.1f} MiB", flush=True)  # fmt: skip
+        for name in a.only or list(FUSERS):
+            r = subprocess_case(["--case", name, "--frames", str(a.frames)])
+            results.append(r)
+            for c, v in r["sizes"].items():
+                print(f"{name:<11} {c:>5}x{c:<4} {v['tiles']:>6} {v['map_mib']:>8.1f} {1e3 * v['median_wall_s']:>9.1f} "
+                      f"{1e3 * v['min_wall_s']:>7.1f} {1e3 * v['median_cpu_s']:>7.1f} {1 / v['median_wall_s']:>6.2f}")  # fmt: skip
+            small, big = r["sizes"]["512"], r["sizes"]["4096"]
+            r["ratio_4096_over_512"] = ratio = big["median_wall_s"] / small["median_wall_s"]
+            r["ratio_min"] = big["min_wall_s"] / small["min_wall_s"]
+            r["ratio_cpu"] = big["median_cpu_s"] / small["median_cpu_s"]
+            print(f"{name:<11} ratio 4096/512: median wall {ratio:.3f}, min wall {r['ratio_min']:.3f}, "
+                  f"median cpu {r['ratio_cpu']:.3f} (target <= 1.15); peak RSS {r['peak_rss_mib']:.0f} MiB with both maps, "
+                  f"Python peak {r['py_peak_mib']:.1f} MiB", flush=True)  # fmt: skip
     if not a.no_train:
         for args in (["200", "0.15", "256"], ["100", "0.3", "128"]):
             best = {}

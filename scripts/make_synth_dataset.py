@@ -106,11 +106,11 @@ def main() -> int:
     ap.add_argument("--size", default="640x360")
     ap.add_argument("--full", action="store_true", help="BDD-sized clips: 40 s at 1280x720")
     ap.add_argument("--frontend-minutes", type=float, default=12.0)
-    budget = ap.add_mutually_exclusive_group()
-    budget.add_argument("--fusion-epochs", type=positive_int,
+    fusion_budget = ap.add_mutually_exclusive_group()
+    fusion_budget.add_argument("--fusion-epochs", type=positive_int,
                         help="the fusion's training budget in epochs (default 8, about 25 min here; an epoch "
                              "budget makes the run repeatable for a seed, whatever the machine's load)")
-    budget.add_argument("--fusion-minutes", type=positive_float,
+    fusion_budget.add_argument("--fusion-minutes", type=positive_float,
                         help="a wall-clock budget for the fusion instead of --fusion-epochs")
     ap.add_argument("--fusion-threads", type=positive_int, default=2, help="torch threads of the fusion training (default 2)")
     ap.add_argument("--workers", type=int, default=2)

@@ -111,7 +111,8 @@ def bilstm_unrolled(lstm: nn.LSTM, x: torch.Tensor) -> tuple[torch.Tensor, torch
         for t in (reversed(range(len(gx))) if backwards else range(len(gx))):
             g = gx[t] if h is None else gx[t] + F.linear(h, w_hh)
             i, f, gg, o = g.chunk(4, 1)  # PyTorch's gate order
-            c = torch.sigmoid(i) * torch.tanh(gg) if c is None else torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(gg)
+            ig = torch.sigmoid(i) * torch.tanh(gg)
+            c = ig if c is None else torch.sigmoid(f) * c + ig
             h = torch.sigmoid(o) * torch.tanh(c)
             out[t] = h
         ys.append(torch.stack(out, 1))
