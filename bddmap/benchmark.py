@@ -235,6 +235,7 @@ class SceneScore:
     scoring_s: float = 0.0
     method_s: dict = field(default_factory=dict)  # method -> fusion seconds (step + read_ego + render)
     registration_s: float = 0.0  # refine_trajectory, once per level (not in fusion_s)
+    registration: dict = field(default_factory=dict)  # level key -> refine_trajectory's statistics
 
 
 def score_scene(preds: BevPredictions, ann: Annotation, fusers: dict, levels: list[float], seed: int,
@@ -282,7 +283,8 @@ def score_scene(preds: BevPredictions, ann: Annotation, fusers: dict, levels: li
                 from .nemo.register import refine_trajectory
 
                 t1 = time.perf_counter()
-                refined[reg] = refine_trajectory(preds.probs, mask, measured, bev, reg)[0]
+                refined[reg], stats = refine_trajectory(preds.probs, mask, measured, bev, reg)
+                out.registration[key] = stats
                 out.registration_s += time.perf_counter() - t1
             t1 = time.perf_counter()
             poses = measured if reg is None else refined[reg]
@@ -596,6 +598,8 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
         registration_s += sc.registration_s
         frames_total += sc.frames
         ps = {"frames": sc.frames, "cells_evaluated": sc.cells, "annotation": str(ann_path), "ego": {}, "scene": {}}
+        if sc.registration:
+            ps["registration"] = sc.registration
         for (table, lv, m), (inter, union) in sc.counts.items():
             k = (table, lv, m)
             acc.setdefault(k, IoUAccumulator()).add_counts(inter, union)
@@ -635,7 +639,9 @@ def run_benchmark(cfg: BenchmarkConfig) -> dict:
             "methods": sorted(registered), **cfg.register.to_dict(),
             "what": "the noisy poses of each scene refined together before fusion "
                     "(bddmap.nemo.register.refine_trajectory: each frame registered to its 3 predecessors, "
-                    "pose graph with a 0.5 m prior, twice; yaw kept); the ego read uses the refined poses"},
+                    "pose graph with a prior whose sigma is estimated per scene and level from the offsets of "
+                    "consecutive frames (per_scene.<id>.registration), twice; yaw kept); the ego read uses the "
+                    "refined poses"},
         "bev_grids": [{"bev_grid": json.loads(k), "raster_style": v} for k, v in sorted(styles.items())],
         "scene_resolution": "the bev grid's resolution",
         "evaluation": {
@@ -809,13 +815,25 @@ def results_markdown(results: dict) -> str:
     if cfg.get("registration"):
         r = cfg["registration"]
         L.append(f"- registration (+ reg rows): search ±{r['radius']:g} m across, ±{r['along']:g} m along, "
-                 f"yaw kept; prior {r['prior']:g}, cells weighted exp(-d / {r['near_length']:g} m)")
+                 f"yaw kept; pair prior {r['prior']:g}, cells weighted exp(-d / {r['near_length']:g} m); "
+                 "pose-graph sigma estimated per scene: " + _sigma_summary(results))
     for m, d in cfg["checkpoints"].items():
         L.append(f"- {method_label(m)}: `{d['path']}` sha256 `{d['sha256'][:16]}…`")
     if tm:
         L.append(f"- time: {tm.get('total_s')} s in all ({tm.get('fusion_s')} s fusion, "
                  f"{tm.get('scoring_s')} s rasterizing + scoring)")
     return "\n".join(L) + "\n"
+
+
+def _sigma_summary(results: dict) -> str:
+    """The registration's estimated pose error per noise level (median and range over the scenes)."""
+    by: dict = {}
+    for ps in results["per_scene"].values():
+        for lv, st in (ps.get("registration") or {}).items():
+            by.setdefault(lv, []).append(st["sigma_m"])
+    parts = [f"noise {lv}: median {np.median(v):.2f} m ({min(v):.2f}-{max(v):.2f})"
+             for lv, v in sorted(by.items(), key=lambda kv: float(kv[0]))]
+    return "; ".join(parts) if parts else "none"
 
 
 def _noise_table(res: dict, lvls: list[str], methods: list[str]) -> list[str]:

@@ -5,7 +5,8 @@ On a benchmark's saved predictions (one split):
 
 1. the pose error before and after ``bddmap.nemo.register.refine_trajectory``, along and across
    the track (RMS and median of |error|, metres, in the true pose's ego frame), at every noise
-   level of the benchmark's noise model and seed;
+   level of the benchmark's noise model and seed, with the pose-graph sigma it estimated (median
+   and range over the scenes);
 2. which component of the noise costs the scene-level All mIoU: Overwrite and Maxpool with the
    noise on one component at a time (along the track, across it, yaw), and on all but the lateral one
    (along + yaw: what a perfect lateral registration would leave), scored as the benchmark scores;
@@ -14,10 +15,14 @@ On a benchmark's saved predictions (one split):
    agreement falls off most sharply along the track (a crossing, a stop line) and for the others.
 
     .venv/bin/python scripts/bench_registration.py DATASET [--predictions DIR] [--split val] [--noise 0,0.5]
-        [--neighbours 3[,K...]] [--poses-only]
+        [--neighbours 3[,K...]] [--sigma auto[,S...]] [--pair PRIOR:RADIUS[,...]] [--poses-only]
 
 ``--neighbours``: the pose error of 1 for each number of predecessors every frame is registered
 against (``refine_trajectory(..., neighbours=K)``; the benchmark's is 3); 3 uses the first.
+``--sigma auto[,S...]``: the pose graph's sigma, estimated per scene (the benchmark's) or fixed
+metres; ``--pair PRIOR:RADIUS[,...]``: the pair registrations' prior and search half-width across
+(the benchmark's ``0:1.8``; ``0.5:1.2`` was its setting with the fixed 0.5 m sigma); table 1 has a
+row per (neighbours, sigma, pair) and the pair analysis of 3 uses the first.
 ``--poses-only``: only 1 (to compare settings quickly, e.g. on the train split's predictions:
 ``bddmap benchmark DATASET --split train --out D`` writes them to ``D/predictions``).
 """
@@ -38,7 +43,7 @@ from bddmap.metrics_iou import IoUAccumulator
 from bddmap.nemo.baselines import Maxpool, Overwrite, RangeWeightedMean
 from bddmap.nemo.predictions import ground_truth_path
 from bddmap.nemo.model import StreamFuser
-from bddmap.nemo.register import Registration, refine_pose, refine_trajectory
+from bddmap.nemo.register import SEQUENCE, Registration, refine_pose, refine_trajectory
 
 
 def ego_errors(est: np.ndarray, true: np.ndarray) -> np.ndarray:
@@ -72,12 +77,12 @@ def component_noise(component: str):
     return noise
 
 
-def pair_measurements(p, noisy: np.ndarray, neighbours: int = 3) -> np.ndarray:
+def pair_measurements(p, noisy: np.ndarray, neighbours: int = 3, base: Registration = SEQUENCE) -> np.ndarray:
     """The frame-pair offsets ``refine_trajectory`` measures (each frame against each of its
     ``neighbours`` predecessors alone, yaw fixed), beside the true ones: rows of (measured along,
     measured across, true along, true across, curvature along, curvature across), in the ego frame
-    of the later frame's noisy pose (m, 1/m^2)."""
-    base = Registration()
+    of the later frame's noisy pose (m, 1/m^2); ``base``: the pair registrations' settings (the
+    benchmark's by default)."""
     pair = Registration(**{**base.to_dict(), "angles": (0.0,), "min_gain": 0.0})
     ref = StreamFuser(RangeWeightedMean(p.bev_grid, base.reference_length), p.bev_grid)
     frames = [torch.as_tensor(np.asarray(x), dtype=torch.float32) for x in p.probs]
@@ -111,6 +116,11 @@ def main() -> int:
     ap.add_argument("--noise", default="0,0.5")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--neighbours", default="3", help="comma-separated numbers of predecessors (default 3)")
+    ap.add_argument("--sigma", default="auto",
+                    help="comma-separated pose-graph sigmas: auto (estimated per scene, the benchmark's) or metres")
+    ap.add_argument("--pair", default=f"{SEQUENCE.prior:g}:{SEQUENCE.radius:g}",
+                    help="comma-separated PRIOR:RADIUS of the pair registrations (default the benchmark's "
+                         f"{SEQUENCE.prior:g}:{SEQUENCE.radius:g}; 0.5:1.2 was the one before the sigma estimate)")
     ap.add_argument("--poses-only", action="store_true", help="only the pose-error table")
     args = ap.parse_args()
     try:
@@ -119,6 +129,19 @@ def main() -> int:
             raise ValueError
     except ValueError:
         ap.error(f"--neighbours: positive integers separated by commas, not {args.neighbours!r}")
+    try:
+        sigmas = [x.strip() if x.strip() == "auto" else float(x) for x in args.sigma.split(",")]
+        if any(isinstance(x, float) and not x > 0 for x in sigmas):
+            raise ValueError
+    except ValueError:
+        ap.error(f"--sigma: 'auto' or positive metres separated by commas, not {args.sigma!r}")
+    try:
+        pairs = [Registration(**{**SEQUENCE.to_dict(), "prior": float(a), "radius": float(b)})
+                 for a, b in (x.split(":") for x in args.pair.split(","))]
+        for r in pairs:
+            r.check()
+    except ValueError:
+        ap.error(f"--pair: PRIOR:RADIUS pairs of non-negative numbers separated by commas, not {args.pair!r}")
     torch.set_num_threads(1)
     pred = args.predictions or args.dataset / "benchmark" / "predictions"
     levels = [float(x) for x in args.noise.split(",")]
@@ -136,13 +159,19 @@ def main() -> int:
         noisy = [bm.pose_noise(p.poses, lv, bm._noise_rng(args.seed, p.clip_id, lv)) for p, _ in scenes]
         table = [("measured", np.concatenate([ego_errors(q, p.poses) for q, (p, _) in zip(noisy, scenes)]), None)]
         for k in ks:
-            after, t = [], 0.0
-            for q, (p, _) in zip(noisy, scenes):
-                t0 = time.perf_counter()
-                ref, _ = refine_trajectory(p.probs, p.mask, q, p.bev_grid, Registration(), neighbours=k)
-                t += time.perf_counter() - t0
-                after.append(ego_errors(ref, p.poses))
-            table.append((f"refined, {k} neighbours", np.concatenate(after), t))
+            for sg in sigmas:
+                for pr in pairs:
+                    after, t, sig = [], 0.0, []
+                    for q, (p, _) in zip(noisy, scenes):
+                        t0 = time.perf_counter()
+                        ref, st = refine_trajectory(p.probs, p.mask, q, p.bev_grid, pr, neighbours=k, sigma=sg)
+                        t += time.perf_counter() - t0
+                        after.append(ego_errors(ref, p.poses))
+                        sig.append(st["sigma_m"])
+                    what = (f"sigma {np.median(sig):.2f} m estimated ({min(sig):.2f}-{max(sig):.2f})" if sg == "auto"
+                            else f"sigma {sg:g} m")
+                    table.append((f"refined, {k} neighbours, {what}, pair prior {pr.prior:g} within "
+                                  f"±{pr.radius:g} m", np.concatenate(after), t))
         for name, e, t in table:
             rms, med = np.sqrt((e**2).mean(0)), np.median(np.abs(e), 0)
             cost = "" if t is None else f"{t / n:.3f}"
@@ -152,7 +181,7 @@ def main() -> int:
 
     top = max(levels)
     rows = np.concatenate([pair_measurements(p, bm.pose_noise(p.poses, top, bm._noise_rng(args.seed, p.clip_id, top)),
-                                             ks[0]) for p, _ in scenes])
+                                             ks[0], pairs[0]) for p, _ in scenes])
     print(f"\nWhat the frame pairs measure at noise {top:g} (each frame against each of its {ks[0]} predecessors "
           "alone): slope of the measured offset on the true one (1 = unbiased, 0 = no information) and the "
           "RMS error, by how sharply the agreement falls off along the track:\n")

@@ -372,8 +372,15 @@ def test_register_adds_refined_pose_rows_and_the_headline(tmp_path):
                          "nemo+reg@0.5 - maxpool@0"}
     want = sc["nemo+reg"]["all"] - res["results"]["scene"]["0"]["maxpool"]["all"]
     assert head["nemo+reg@0.5 - maxpool@0"]["delta"] == pytest.approx(want, abs=1e-6)
+    assert res["config"]["registration"]["radius"] == 1.8 and res["config"]["registration"]["prior"] == 0.0
+    # each scene's solve estimated the pose error from the noisy poses themselves: far more at 0.5 than at 0
+    sig = {lv: [ps["registration"][lv]["sigma_m"] for ps in res["per_scene"].values()] for lv in ("0", "0.5")}
+    assert all(ps["registration"][lv]["sigma_source"] == "estimated" for ps in res["per_scene"].values()
+               for lv in ("0", "0.5"))
+    assert max(sig["0"]) < 0.15 < 0.3 < min(sig["0.5"])
     md = (out / "results.md").read_text()
     assert "| Overwrite + reg |" in md and "NeMO + reg [0.5, 0.5] − Maxpool [0, 0]" in md and "registration" in md
+    assert f"noise 0.5: median {np.median(sig['0.5']):.2f} m" in md
     # table 4 keeps the paper's shape (3 methods x 2 levels), the registered rows in a second table of that
     # shape, and All as one row per method
     t4 = md[md.index("## Table 4"):md.index("The paper's headline")]
@@ -383,6 +390,15 @@ def test_register_adds_refined_pose_rows_and_the_headline(tmp_path):
     rows = {ln.split(" | ")[0][2:]: ln for ln in t4.splitlines() if ln.startswith("| ") and not ln.startswith("| Noise") and "+ reg |" in ln}
     assert set(rows) == {"Overwrite + reg", "Maxpool + reg", "NeMO + reg"}
     assert rows["NeMO + reg"].endswith(f"| {sc['nemo+reg']['all']:.1f} |")
+    # --threads sets torch's threads for the run (and results.json records them)
+    before = torch.get_num_threads()
+    want = 2 if before == 1 else 1  # not what the process already has
+    try:
+        assert main(["benchmark", str(ds), "--predictions", str(pred), "--methods", "overwrite", "--noise", "0",
+                     "--threads", str(want), "--out", str(tmp_path / "o1"), "--quiet", "--figures", "0"]) == 0
+        assert json.loads((tmp_path / "o1" / "results.json").read_text())["config"]["torch_threads"] == want
+    finally:
+        torch.set_num_threads(before)
     # without 0 among the levels there is no headline
     res2 = run_benchmark(BenchmarkConfig(ds, methods=("overwrite",), noise=(0.5,), predictions=pred,
                                          out=tmp_path / "o2", quiet=True, figures=0))

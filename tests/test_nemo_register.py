@@ -9,7 +9,7 @@ import torch
 from bddmap.geometry import BevGrid
 from bddmap.nemo import Maxpool, NeMO, Overwrite, preset
 from bddmap.nemo.bigmap import bev_world_xy
-from bddmap.nemo.register import Registration, refine_pose, refine_trajectory
+from bddmap.nemo.register import FALLBACK_SIGMA, Registration, estimate_sigma, refine_pose, refine_trajectory
 
 torch.set_num_threads(2)
 
@@ -173,5 +173,62 @@ def test_refine_trajectory_refuses_inconsistent_inputs():
         refine_trajectory(probs, None, bad, G)
     with pytest.raises(ValueError, match="sigma"):
         refine_trajectory(probs, None, poses, G, sigma=0.0)
+    for bad in ("large", True, None, math.inf):
+        with pytest.raises(ValueError, match="sigma"):
+            refine_trajectory(probs, None, poses, G, sigma=bad)
+    with pytest.raises(ValueError, match="min_sigma"):
+        refine_trajectory(probs, None, poses, G, min_sigma=math.inf)
     with pytest.raises(ValueError, match="iterations"):
         refine_trajectory(probs, None, poses, G, iterations=0)
+
+
+def test_estimate_sigma_is_the_rms_of_consecutive_offsets_over_root_two():
+    rng = np.random.default_rng(0)
+    e = rng.normal(0.0, 0.4, 2001)  # independent per-frame errors: consecutive offsets are their differences
+    assert estimate_sigma(np.diff(e)) == pytest.approx(0.4, rel=0.05)
+    assert estimate_sigma([0.0] * 10) == 0.02 and estimate_sigma([0.0] * 10, min_sigma=0.1) == 0.1
+    assert estimate_sigma([0.3] * 4) is None  # too few to say
+    assert estimate_sigma([0.3, np.nan, 0.3, 0.3, 0.3, 0.3]) == pytest.approx(0.3 / math.sqrt(2))
+
+
+def _turned(poses: np.ndarray, theta: float) -> np.ndarray:
+    """Poses of the road world turned by theta about the world origin."""
+    c, s = math.cos(theta), math.sin(theta)
+    return np.c_[c * poses[:, 0] - s * poses[:, 1], s * poses[:, 0] + c * poses[:, 1], poses[:, 2] + theta]
+
+
+def turned_frame(pose, theta: float) -> np.ndarray:
+    """The frame at ``pose`` of the road world turned by theta (the road runs along (cos theta, sin theta))."""
+    xy = bev_world_xy(torch.as_tensor(pose, dtype=torch.float64), G).numpy()
+    c, s = math.cos(theta), math.sin(theta)
+    return world_probs(np.stack([c * xy[..., 0] + s * xy[..., 1], -s * xy[..., 0] + c * xy[..., 1]], -1))
+
+
+def test_the_pose_graph_sigma_follows_the_noise_so_exact_poses_stay_and_noisy_ones_move():
+    theta = math.radians(60.0)  # a road heading north-east: ego axes are not world axes
+    poses = _turned(true_poses(20), theta)
+    probs = np.stack([turned_frame(p, theta) for p in poses])
+    masks = np.ones((len(poses), G.rows, G.cols), bool)
+    e = np.random.default_rng(5).normal(0, 0.4, len(poses))
+    ax = {"along": np.c_[np.cos(poses[:, 2]), np.sin(poses[:, 2])],
+          "across": np.c_[-np.sin(poses[:, 2]), np.cos(poses[:, 2])]}
+    sig, lat = {}, {}
+    for name, noisy in {"exact": poses, "along": poses + np.c_[e[:, None] * ax["along"], np.zeros(len(poses))],
+                        "across": poses + np.c_[e[:, None] * ax["across"], np.zeros(len(poses))]}.items():
+        out, info = refine_trajectory(probs, masks, noisy, G)
+        assert info["sigma_source"] == "estimated"
+        sig[name] = info["sigma_m"]
+        lat[name] = (np.array([ego_error(n, p)[1] for n, p in zip(noisy, poses)]),
+                     np.array([ego_error(n, p)[1] for n, p in zip(out, poses)]))
+    # exact poses: the pairs agree, the prior is tight and nothing moves
+    assert sig["exact"] < 0.05 and np.abs(lat["exact"][1]).max() < 0.02
+    # lateral noise is what the consecutive pairs see (about the noise), and it is corrected
+    assert 0.25 < sig["across"] < 0.6
+    assert np.sqrt((lat["across"][1] ** 2).mean()) < 0.5 * np.sqrt((lat["across"][0] ** 2).mean())
+    # noise along the road alone is not lateral: the estimate stays small (it reads the ego y offsets)
+    assert sig["along"] < 0.3 * sig["across"]
+    # a given sigma is used as given; a sequence too short to estimate one gets the fallback
+    _, info = refine_trajectory(probs, masks, poses, G, sigma=0.3)
+    assert info["sigma_m"] == 0.3 and info["sigma_source"] == "given"
+    _, info = refine_trajectory(probs[:4], masks[:4], poses[:4], G)
+    assert info["sigma_m"] == FALLBACK_SIGMA and info["sigma_source"] == "fallback"

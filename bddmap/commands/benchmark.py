@@ -48,9 +48,9 @@ def _ablation(text: str) -> tuple[str, Path]:
 def _registration(on: bool):
     if not on:
         return None
-    from ..nemo.register import Registration  # torch: imported only when asked for
+    from ..nemo.register import SEQUENCE  # torch: imported only when asked for
 
-    return Registration()
+    return SEQUENCE
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -76,6 +76,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--register", action="store_true",
                    help="also run every method at the poses refined by registering each frame against its "
                         "predecessors (rows '+ reg'; bddmap.nemo.register, data_spec/benchmark.md)")
+    p.add_argument("--threads", type=positive_int, metavar="N",
+                   help="torch CPU threads (default: torch's choice; give 1 to each of two benchmarks run side by "
+                        "side on 2 cores: oversubscribed threads spin and run several times slower)")
     add_quiet(p)
 
 
@@ -100,6 +103,10 @@ def run(args) -> int:
         cfg.check()
     except ValueError as e:
         return _usage_error(str(e))
+    if args.threads:
+        import torch  # imported only when asked for (run_benchmark imports it in any case)
+
+        torch.set_num_threads(args.threads)
     res = run_benchmark(cfg)
     print(res["summary"])
     return 0

@@ -20,18 +20,22 @@ camera: near predictions are sharper) with the map's, normalised by the map's
 energy under the frame's footprint (normalised cross-correlation ``rho`` in
 [0, 1]).  The score is ``rho - prior (d / radius)^2 - angle_prior (a / max|a|)^2``:
 with equal agreement the measured pose wins, which keeps straight lane lines
-(flat along the track) from sliding.  The best shift is refined to sub-cell
+(flat along the track) from sliding (``prior`` 0, as in :data:`SEQUENCE`, leaves
+that to the pose graph of :func:`refine_trajectory`).  The best shift is refined to sub-cell
 by a parabola through its neighbours on each axis.  The pose is kept when the
 frame has (almost) no elements, when less than ``min_overlap`` of its
 footprint is mapped, or when the best score does not beat the pose's by
 ``min_gain``.
 
 :func:`refine_trajectory` (a whole sequence, offline) registers every frame
-against its predecessors and solves a small pose graph with a prior on every
-pose, so that no frame anchors the others; ``bddmap benchmark --register``
-uses it.  ``StreamFuser(..., register=Registration())`` is the online form
-(each frame against the map of the frames before it); it follows wherever the
-first frames put the map.
+against its predecessors (:data:`SEQUENCE`: no prior inside a pair) and solves
+a small pose graph with a prior on every pose, so that no frame anchors the
+others; the prior's sigma is estimated from the sequence (how far apart
+consecutive frames register), so exact poses stay put and noisy ones move as
+far as the frames say.  ``bddmap benchmark --register`` uses it.
+``StreamFuser(..., register=Registration())`` is the online form (each frame
+against the map of the frames before it); it follows wherever the first frames
+put the map.
 
 Both work with any fuser (Overwrite, Maxpool, NeMO): a matching step in front
 of the fusion, not part of a fuser's weights.
@@ -49,13 +53,14 @@ import torch.nn.functional as F
 from ..geometry import BevGrid, parabola_peak_offset
 from .bigmap import bev_world_xy
 
-__all__ = ["Registration", "refine_pose", "refine_trajectory"]
+__all__ = ["FALLBACK_SIGMA", "SEQUENCE", "Registration", "estimate_sigma", "refine_pose", "refine_trajectory"]
 
 
 @dataclass(frozen=True)
 class Registration:
-    """Search space and acceptance rule of :func:`refine_pose` (module docstring); :func:`refine_trajectory`
-    uses the same settings for its pair registrations, with the yaw fixed and no acceptance threshold."""
+    """Search space and acceptance rule of :func:`refine_pose` (module docstring).  The defaults are the
+    online registration's; :func:`refine_trajectory` takes its own (default :data:`SEQUENCE`) for its pair
+    registrations, with the yaw fixed and no acceptance threshold."""
 
     radius: float = 1.2  # metres, half-width of the search across the track (ego y)
     along: float = 1.2  # metres, half-width of the search along the track (ego x)
@@ -174,20 +179,52 @@ def _curvature(rho: torch.Tensor, i: int, j: int, res: float) -> tuple[float, fl
     return along, across
 
 
-def refine_trajectory(probs, masks, poses, bev: BevGrid, reg: Registration = Registration(), neighbours: int = 3,
-                      sigma: float = 0.5, kappa: float = 10.0, iterations: int = 2) -> tuple[np.ndarray, dict]:
+#: the pair registrations of :func:`refine_trajectory` (and so of ``bddmap benchmark --register``):
+#: no prior inside a pair (its offset is measured unshrunk; the pose graph's prior, with the sigma
+#: estimated from the pairs, does the shrinking) and a search of +-1.8 m across the track (two frames
+#: with independent 0.5 m errors are 0.7 m RMS apart)
+SEQUENCE = Registration(radius=1.8, prior=0.0)
+#: the pose graph's sigma (m) when fewer than ``_MIN_LAG1`` consecutive pairs measured an offset
+FALLBACK_SIGMA = 0.5
+_MIN_LAG1 = 5
+
+
+def estimate_sigma(across_lag1, min_sigma: float = 0.02) -> float | None:
+    """The per-frame pose error (m) implied by the across-track offsets of consecutive frame pairs.
+
+    With independent per-frame errors of sigma, the offset of two frames is the difference of their
+    errors plus the registration's own error, so its mean square is ``2 sigma^2 + sigma_m^2``;
+    ``RMS / sqrt(2)`` overestimates sigma by what the registration itself adds, which only lets the
+    corrections be as large as the pairs' own scatter.  ``None`` with fewer than 5 offsets."""
+    a = np.asarray(across_lag1, dtype=np.float64).reshape(-1)
+    a = a[np.isfinite(a)]
+    if len(a) < _MIN_LAG1:
+        return None
+    return max(float(min_sigma), float(np.sqrt((a**2).mean()) / math.sqrt(2.0)))
+
+
+def refine_trajectory(probs, masks, poses, bev: BevGrid, reg: Registration = SEQUENCE, neighbours: int = 3,
+                      sigma: float | str = "auto", kappa: float = 10.0, iterations: int = 2,
+                      min_sigma: float = 0.02) -> tuple[np.ndarray, dict]:
     """Poses (N, 3) of a whole frame sequence refined together (a small pose graph), and statistics.
 
-    Each frame is registered (:func:`refine_pose`, yaw fixed, no acceptance threshold) against each of
-    its ``neighbours`` predecessors alone, giving a relative offset ``r_ts`` of its position correction
-    against theirs (``d_t - d_s = r_ts``) and an information matrix from how sharply the agreement falls
-    off along and across the track (``kappa`` x curvature: straight solid lines pin the lateral offset
-    and leave the along-track one free).  The corrections ``d`` (N, 2) minimise
-    ``sum |d_t|^2 / sigma^2 + sum (d_t - d_s - r_ts)^T I_ts (d_t - d_s - r_ts)``: the prior keeps the
-    sequence where the poses put it on average (no anchoring on the first frame), the relative terms
-    make neighbouring frames agree.  ``sigma`` (m): the expected pose error.  Yaw is not refined.
-    ``iterations`` > 1 registers the pairs again at the refined poses (the pair prior then shrinks
-    only what is left of their offsets) and solves again.
+    Each frame is registered (:func:`refine_pose`, yaw fixed, no acceptance threshold; ``reg``, by
+    default :data:`SEQUENCE`) against each of its ``neighbours`` predecessors alone, giving a relative
+    offset ``r_ts`` of its position correction against theirs (``d_t - d_s = r_ts``) and an information
+    matrix from how sharply the agreement falls off along and across the track (``kappa`` x curvature:
+    straight solid lines pin the lateral offset and leave the along-track one free).  The corrections
+    ``d`` (N, 2) minimise ``sum |d_t|^2 / sigma^2 + sum (d_t - d_s - r_ts)^T I_ts (d_t - d_s - r_ts)``:
+    the prior keeps the sequence where the poses put it on average (no anchoring on the first frame),
+    the relative terms make neighbouring frames agree.  ``sigma`` (m): the expected pose error;
+    ``"auto"`` (default) estimates it from the sequence itself (:func:`estimate_sigma` of the
+    across-track offsets of consecutive frames, measured at the given poses; :data:`FALLBACK_SIGMA`
+    with fewer than 5 of them), so exact poses are kept nearly exact and noisy ones are corrected
+    as far as the pairs say.  Yaw is not refined.
+    ``iterations`` > 1 registers the pairs again at the refined poses and solves again (the prior
+    stays on the total correction, with the sigma of the first pass).
+
+    Statistics: ``pairs`` (measured offsets of the last pass), ``mean_shift_m``, ``sigma_m`` (the
+    prior's sigma) and ``sigma_source`` (``given``, ``estimated`` or ``fallback``).
     """
     from .baselines import RangeWeightedMean
     from .model import StreamFuser
@@ -200,20 +237,25 @@ def refine_trajectory(probs, masks, poses, bev: BevGrid, reg: Registration = Reg
                          + ("" if masks is None else f" and {len(masks)} masks"))
     if not np.isfinite(poses).all():
         raise ValueError("refine_trajectory: the poses must be finite")
-    if not (sigma > 0 and kappa >= 0 and int(neighbours) >= 1 and int(iterations) >= 1):
-        raise ValueError("refine_trajectory: sigma must be positive, kappa non-negative, neighbours and "
-                         "iterations at least 1")
+    auto = isinstance(sigma, str)
+    if (auto and sigma != "auto") or isinstance(sigma, bool) or not (auto or isinstance(sigma, (int, float))):
+        raise ValueError(f"refine_trajectory: sigma must be 'auto' or a positive number of metres, not {sigma!r}")
+    if not ((auto or (sigma > 0 and math.isfinite(sigma))) and kappa >= 0 and 0 < min_sigma < math.inf
+            and int(neighbours) >= 1 and int(iterations) >= 1):
+        raise ValueError("refine_trajectory: sigma must be positive (or 'auto'), kappa non-negative, min_sigma "
+                         "positive, neighbours and iterations at least 1")
     pair = Registration(**{**reg.to_dict(), "angles": (0.0,), "min_gain": 0.0})
     ref = StreamFuser(RangeWeightedMean(bev, reg.reference_length), bev)
     frames = [torch.as_tensor(np.asarray(probs[t]), dtype=torch.float32) for t in range(n)]
     fmask = [None if masks is None else torch.as_tensor(np.asarray(masks[t])).bool() for t in range(n)]
     D = np.zeros((n, 2))  # corrections so far; each iteration registers the pairs at poses + D
+    sig, source = (None, None) if auto else (float(sigma), "given")
+    used = 0
     for _ in range(int(iterations)):
         cur = poses.copy()
         cur[:, :2] += D
-        A = np.eye(2 * n) / sigma**2
-        b = np.zeros(2 * n)
-        used = 0
+        meas = []  # (s, t, r = D_t - D_s, information (2, 2) in the world frame)
+        lag1 = []  # across-track offsets of consecutive frames (the sigma estimate)
         for s_ in range(n - 1):  # frame s_ alone as the reference of its successors
             ref.reset()
             ref.step(frames[s_], cur[s_], fmask[s_])
@@ -221,19 +263,28 @@ def refine_trajectory(probs, masks, poses, bev: BevGrid, reg: Registration = Reg
                 q, info = refine_pose(ref.read, frames[t], fmask[t], cur[t], bev, pair)
                 if "curvature" not in info:  # few elements or little overlap: no measurement
                     continue
-                r = q[:2] - cur[t, :2] + D[t] - D[s_]  # D_t - D_s
                 c, sn = math.cos(cur[t, 2]), math.sin(cur[t, 2])
+                step = q[:2] - cur[t, :2]
+                if t == s_ + 1:
+                    lag1.append(-sn * step[0] + c * step[1])
                 Rm = np.array([[c, -sn], [sn, c]])
-                I = kappa * Rm @ np.diag(info["curvature"]) @ Rm.T
-                it, is_ = slice(2 * t, 2 * t + 2), slice(2 * s_, 2 * s_ + 2)
-                A[it, it] += I
-                A[is_, is_] += I
-                A[it, is_] -= I
-                A[is_, it] -= I
-                b[it] += I @ r
-                b[is_] -= I @ r
-                used += 1
+                meas.append((s_, t, step + D[t] - D[s_], kappa * Rm @ np.diag(info["curvature"]) @ Rm.T))
+        if sig is None:  # the first pass, at the given poses
+            est = estimate_sigma(lag1, min_sigma)
+            sig, source = (FALLBACK_SIGMA, "fallback") if est is None else (est, "estimated")
+        A = np.eye(2 * n) / sig**2
+        b = np.zeros(2 * n)
+        for s_, t, r, I in meas:
+            it, is_ = slice(2 * t, 2 * t + 2), slice(2 * s_, 2 * s_ + 2)
+            A[it, it] += I
+            A[is_, is_] += I
+            A[it, is_] -= I
+            A[is_, it] -= I
+            b[it] += I @ r
+            b[is_] -= I @ r
+        used = len(meas)
         D = np.linalg.solve(A, b).reshape(n, 2)
     out = poses.copy()
     out[:, :2] += D
-    return out, {"pairs": used, "mean_shift_m": float(np.linalg.norm(D, axis=1).mean()) if n else 0.0}
+    return out, {"pairs": used, "mean_shift_m": float(np.linalg.norm(D, axis=1).mean()) if n else 0.0,
+                 "sigma_m": float(sig), "sigma_source": source}
