@@ -121,7 +121,7 @@ def main() -> int:
     ap.add_argument("--pose-noise", type=float, default=0.0,
                     help="fusion training pose-noise augmentation sigma (bddmap train --pose-noise; default 0 as the "
                          "paper; 0.5 gains 2.4 points at benchmark noise 0.5 unregistered, loses 2.4 at noise 0 "
-                         "and gains nothing with --register: README)")
+                         "and gained nothing with the fixed-prior --register of then: README)")
     ap.add_argument("--keep-frontend", action="store_true",
                     help="reuse DATASET/checkpoints/frontend.pt when it exists (train only the fusion)")
     ap.add_argument("--skip-train", action="store_true", help="only Overwrite and Maxpool (no NeMO) in the benchmark")
