@@ -18,7 +18,7 @@
     .venv/bin/python scripts/make_synth_dataset.py --out runs/synth [--train 40 --val 8] [--full]
 
 Defaults: 40 training + 8 validation scenes of 20 s at 640x360, frontend 12 min and fusion
-8 epochs (25 min here) of training (from scratch 39 min here with a 15-minute fusion, so about 49 min;
+8 epochs (25 min here) of training (from scratch 45.4 min here, measured on an idle machine;
 a rerun with ``--keep-frontend``, which reuses the clips too, 27 min); ``--full`` makes BDD-sized clips
 (40 s at 1280x720).  Every step is resumable: rerunning skips what is up to date.
 """
