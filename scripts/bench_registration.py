@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -136,8 +137,7 @@ def main() -> int:
     except ValueError:
         ap.error(f"--sigma: 'auto' or positive metres separated by commas, not {args.sigma!r}")
     try:
-        pairs = [Registration(**{**SEQUENCE.to_dict(), "prior": float(a), "radius": float(b)})
-                 for a, b in (x.split(":") for x in args.pair.split(","))]
+        pairs = [replace(SEQUENCE, prior=float(a), radius=float(b)) for a, b in (x.split(":") for x in args.pair.split(","))]
         for r in pairs:
             r.check()
     except ValueError:

@@ -1,6 +1,7 @@
 """``bddmap benchmark`` end to end on hand-made scenes: predictions built from the ground truth."""
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -345,7 +346,7 @@ def test_ground_truth_beside_the_predictions_wins(tmp_path):
     assert ped["intersection"] == 0 and ped["union"] > 0  # predicted crossings are now false positives
 
 
-def test_register_adds_refined_pose_rows_and_the_headline(tmp_path):
+def test_register_adds_refined_pose_rows_and_the_headline(tmp_path, monkeypatch):
     from bddmap.nemo import NeMO, preset, save_checkpoint
 
     torch.manual_seed(0)
@@ -393,6 +394,8 @@ def test_register_adds_refined_pose_rows_and_the_headline(tmp_path):
     # --threads sets torch's threads for the run (and results.json records them)
     before = torch.get_num_threads()
     want = 2 if before == 1 else 1  # not what the process already has
+    # threads() also sets OMP_NUM_THREADS (for child processes) when unset: keep the environment as it was
+    monkeypatch.setenv("OMP_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", str(before)))
     try:
         assert main(["benchmark", str(ds), "--predictions", str(pred), "--methods", "overwrite", "--noise", "0",
                      "--threads", str(want), "--out", str(tmp_path / "o1"), "--quiet", "--figures", "0"]) == 0

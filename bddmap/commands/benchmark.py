@@ -104,9 +104,9 @@ def run(args) -> int:
     except ValueError as e:
         return _usage_error(str(e))
     if args.threads:
-        import torch  # imported only when asked for (run_benchmark imports it in any case)
+        from ..nemo.train import threads  # torch: imported only when asked for (run_benchmark needs it anyway)
 
-        torch.set_num_threads(args.threads)
+        threads(args.threads)
     res = run_benchmark(cfg)
     print(res["summary"])
     return 0

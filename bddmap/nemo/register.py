@@ -237,25 +237,24 @@ def refine_trajectory(probs, masks, poses, bev: BevGrid, reg: Registration = SEQ
                          + ("" if masks is None else f" and {len(masks)} masks"))
     if not np.isfinite(poses).all():
         raise ValueError("refine_trajectory: the poses must be finite")
-    auto = isinstance(sigma, str)
-    if (auto and sigma != "auto") or isinstance(sigma, bool) or not (auto or isinstance(sigma, (int, float))):
+    auto = sigma == "auto" if isinstance(sigma, str) else None
+    if not (auto or (auto is None and isinstance(sigma, (int, float)) and not isinstance(sigma, bool)
+                     and 0 < sigma < math.inf)):
         raise ValueError(f"refine_trajectory: sigma must be 'auto' or a positive number of metres, not {sigma!r}")
-    if not ((auto or (sigma > 0 and math.isfinite(sigma))) and kappa >= 0 and 0 < min_sigma < math.inf
-            and int(neighbours) >= 1 and int(iterations) >= 1):
-        raise ValueError("refine_trajectory: sigma must be positive (or 'auto'), kappa non-negative, min_sigma "
-                         "positive, neighbours and iterations at least 1")
+    if not (kappa >= 0 and 0 < min_sigma < math.inf and int(neighbours) >= 1 and int(iterations) >= 1):
+        raise ValueError("refine_trajectory: kappa must be non-negative, min_sigma positive, neighbours and "
+                         "iterations at least 1")
     pair = Registration(**{**reg.to_dict(), "angles": (0.0,), "min_gain": 0.0})
     ref = StreamFuser(RangeWeightedMean(bev, reg.reference_length), bev)
     frames = [torch.as_tensor(np.asarray(probs[t]), dtype=torch.float32) for t in range(n)]
     fmask = [None if masks is None else torch.as_tensor(np.asarray(masks[t])).bool() for t in range(n)]
     D = np.zeros((n, 2))  # corrections so far; each iteration registers the pairs at poses + D
     sig, source = (None, None) if auto else (float(sigma), "given")
-    used = 0
     for _ in range(int(iterations)):
         cur = poses.copy()
         cur[:, :2] += D
         meas = []  # (s, t, r = D_t - D_s, information (2, 2) in the world frame)
-        lag1 = []  # across-track offsets of consecutive frames (the sigma estimate)
+        lag1 = []  # across-track offsets of consecutive frames (the sigma estimate, first pass only)
         for s_ in range(n - 1):  # frame s_ alone as the reference of its successors
             ref.reset()
             ref.step(frames[s_], cur[s_], fmask[s_])
@@ -265,7 +264,7 @@ def refine_trajectory(probs, masks, poses, bev: BevGrid, reg: Registration = SEQ
                     continue
                 c, sn = math.cos(cur[t, 2]), math.sin(cur[t, 2])
                 step = q[:2] - cur[t, :2]
-                if t == s_ + 1:
+                if sig is None and t == s_ + 1:
                     lag1.append(-sn * step[0] + c * step[1])
                 Rm = np.array([[c, -sn], [sn, c]])
                 meas.append((s_, t, step + D[t] - D[s_], kappa * Rm @ np.diag(info["curvature"]) @ Rm.T))
@@ -282,9 +281,8 @@ def refine_trajectory(probs, masks, poses, bev: BevGrid, reg: Registration = SEQ
             A[is_, it] -= I
             b[it] += I @ r
             b[is_] -= I @ r
-        used = len(meas)
         D = np.linalg.solve(A, b).reshape(n, 2)
     out = poses.copy()
     out[:, :2] += D
-    return out, {"pairs": used, "mean_shift_m": float(np.linalg.norm(D, axis=1).mean()) if n else 0.0,
+    return out, {"pairs": len(meas), "mean_shift_m": float(np.linalg.norm(D, axis=1).mean()) if n else 0.0,
                  "sigma_m": float(sig), "sigma_source": source}
