@@ -48,7 +48,9 @@ from PyQt5 import QtCore, QtGui, QtWidgets
 from bddmap.core.errors import BddmapError
 from bddmap.core.io import atomic_path
 
-from .documents import DRAW_MODES, labelme_config
+from labelme.widgets.label_list_widget import format_shape_label
+
+from .documents import DOUBTFUL, DRAW_MODES, labelme_config, shape_confidence
 from .frames import FrameLocator
 from .mapview import image_from_widget, world_from_view_point
 from .session import ReviewSession, SaveResult, open_review, save_review
@@ -145,6 +147,24 @@ class ReviewWindow(MainWindow):
         for note in self.session.notes:
             self.show_status_message(note, 10000)
         self._place_window()
+
+    # ---- confidence: the pre-annotations' confidence in the label list, yellow vertices on doubtful ones
+    @staticmethod
+    def confidence_of(shape) -> float:
+        """The bddmap confidence of a LabelMe ``Shape`` (1 for one drawn here)."""
+        return shape_confidence({"bddmap": (shape.other_data or {}).get("bddmap")})
+
+    def add_label(self, shape) -> None:
+        super().add_label(shape)
+        c = self.confidence_of(shape)
+        if c < 1.0:  # LabelMe's own text, then the confidence (the list is ordered by it: doubtful first)
+            item = self._docks.label_list.find_item_by_shape(shape)
+            item.setText(f"{format_shape_label(shape)}  {'(doubtful) ' if c < DOUBTFUL else ''}{c:.2f}")
+
+    def _update_shape_color(self, shape) -> None:
+        super()._update_shape_color(shape)
+        if self.confidence_of(shape) < DOUBTFUL:
+            shape.vertex_fill_color = QtGui.QColor(255, 210, 0)
 
     def _hide_unused_widgets(self) -> None:
         """LabelMe's AI-assisted annotation boxes (disabled without a model) and its Flags dock (the

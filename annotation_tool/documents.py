@@ -20,6 +20,7 @@ from .mapview import MapView
 
 __all__ = [
     "CLASS_COLORS",
+    "DOUBTFUL",
     "DRAW_MODES",
     "annotation_from_document",
     "doc_grid",
@@ -28,12 +29,15 @@ __all__ = [
     "labelme_config",
     "labelme_document",
     "same_elements",
+    "shape_confidence",
 ]
 
 #: LabelMe colours of the three classes (RGB), as in ``bddmap export --format masks`` overlays.
 CLASS_COLORS = {"divider": (255, 0, 0), "ped_crossing": (0, 255, 0), "boundary": (0, 0, 255)}
 #: Shape types a person may draw (the others are hidden in the GUI).
 DRAW_MODES = ("polygon", "linestrip", "line")
+#: pre-annotations below this confidence are "doubtful": listed first, with yellow vertices in the window
+DOUBTFUL = 0.5
 REVIEW_FORMAT = "bddmap.review"
 REVIEW_VERSION = 1
 
@@ -101,10 +105,11 @@ def annotation_from_document(doc: dict, grid: PixelmapGrid, clip_id: str, geo_or
 
 
 def same_elements(a: Annotation, b: Annotation, tol: float = 1e-5) -> bool:
-    """Same elements (ids, classes, attributes, confidence; vertices within ``tol`` m)."""
+    """Same elements (ids, classes, attributes, confidence; vertices within ``tol`` m), in any order
+    (the review lists the least confident first)."""
     if len(a.elements) != len(b.elements):
         return False
-    for x, y in zip(a.elements, b.elements):
+    for x, y in zip(sorted(a.elements, key=lambda e: e.id), sorted(b.elements, key=lambda e: e.id)):
         if (x.id, x.cls, x.attributes, round(x.confidence, 6)) != (y.id, y.cls, y.attributes, round(y.confidence, 6)):
             return False
         if x.geometry.geom_type != y.geometry.geom_type:
@@ -132,5 +137,17 @@ def labelme_document(ann: Annotation, view: MapView, image: Path, label_dir: Pat
     with the ``bddmap_review`` record."""
     rel = Path(os.path.relpath(image.absolute(), label_dir.absolute())).as_posix()
     doc = to_labelme(ann, view.grid, image_path=rel)
+    # the least confident pre-annotations first (LabelMe lists the shapes in this order): a reviewer starts
+    # with the doubtful ones; drawn or reviewed shapes (confidence 1) keep their order after them
+    doc["shapes"] = sorted(doc["shapes"], key=shape_confidence)
     doc["bddmap_review"] = _review_meta(view, opened_from)
     return doc
+
+
+def shape_confidence(shape: dict) -> float:
+    """A LabelMe shape's bddmap confidence (1 for a shape drawn in LabelMe)."""
+    b = shape.get("bddmap") if isinstance(shape, dict) else None
+    try:
+        return float(b["confidence"]) if isinstance(b, dict) else 1.0
+    except (KeyError, TypeError, ValueError):
+        return 1.0

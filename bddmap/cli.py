@@ -31,8 +31,13 @@ COMMANDS = [
 ]
 
 
-def _available():
+def _available(only: str | None = None):
+    """(name, module) of the commands that can run here; with ``only``, the other commands' modules
+    are not imported (``None`` in their place): starting one command costs only its own imports."""
     for name, mod in COMMANDS:
+        if only is not None and name != only:
+            yield name, None
+            continue
         try:
             yield name, importlib.import_module(f"bddmap.commands.{mod}")
         except ModuleNotFoundError as e:
@@ -41,9 +46,8 @@ def _available():
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    """The CLI parser; ``only``: the command being run, the only one whose options are
-    built (the others' modules are still imported for their help line, but their
-    option defaults, which may import heavy modules, are not)."""
+    """The CLI parser; ``only``: the command being run, the only one whose module is imported
+    and whose options are built (the others are listed by name only)."""
     parser = argparse.ArgumentParser(
         prog="bddmap",
         description="BEV road-map datasets from dashcam clips, and the NeMO map-growing model.",
@@ -51,11 +55,13 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("-V", "--version", action="version", version=f"bddmap {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name, module in _available():
+    for name, module in _available(only):
+        if module is None:
+            sub.add_parser(name)
+            continue
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors")
-        if only is None or only == name:
-            module.add_arguments(p)
+        module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser
 

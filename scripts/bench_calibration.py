@@ -47,6 +47,7 @@ from bddmap.synth import SCENARIOS  # noqa: E402
 from bddmap.synth.options import add_synth_options, cached_clip  # noqa: E402
 from bddmap.trajectory.stage import run_stage as run_trajectory  # noqa: E402
 from bddmap.core.video import VideoReader  # noqa: E402
+from benchlib import print_load  # noqa: E402  (scripts/benchlib.py)
 
 TARGETS = {"median_deg": 0.3, "p90_deg": 0.6, "height_pct": 5.0, "time_ratio": 0.20}
 
@@ -163,6 +164,7 @@ def bench_clip(cache: Path, k: int, args) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    print_load("bench_calibration")
     if args.dataset is not None:
         return dataset_errors(args.dataset, args.truth or args.dataset.resolve().parent / "source" / "truth")
 

@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 from bddmap.synth.options import add_synth_options, synth_argv
+from benchlib import print_load  # noqa: E402  (scripts/benchlib.py)
 
 
 def main() -> int:
@@ -34,6 +35,7 @@ def main() -> int:
     ap.add_argument("--workdir", type=Path)
     ap.add_argument("--repeat", type=int, default=2, help="alternate the three runs this many times; medians")
     args = ap.parse_args()
+    print_load("bench_dataset")
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_dataset_"))
     src = work / "src"
     py = [sys.executable, "-m", "bddmap"]

@@ -56,6 +56,7 @@ from bddmap.pipeline import process_clip
 from bddmap.pixelmap import stage as pixelmap
 from bddmap.synth import SCENARIOS, SynthConfig, generate
 from bddmap.synth.options import add_synth_options, size_text, synth_config
+from benchlib import print_load  # noqa: E402  (scripts/benchlib.py)
 
 
 def make_clip(root: Path, config: SynthConfig) -> str:
@@ -234,6 +235,7 @@ def main() -> int:
     ap.add_argument("--redo-elements", action="store_true", help="redo the elements stage only")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     args = ap.parse_args()
+    print_load("bench_elements")
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_elements_"))
     work.mkdir(parents=True, exist_ok=True)
     tuning = run_clips(args, work, args.seed, args.clips, "tuning")

@@ -31,6 +31,7 @@ from bddmap.metrics.iou import IoUAccumulator
 from bddmap.nemo.baselines import Maxpool, Overwrite, RangeWeightedMean
 from bddmap.nemo.fuser import FuserBase
 from bddmap.nemo.predictions import ground_truth_path
+from benchlib import print_load  # noqa: E402  (scripts/benchlib.py)
 
 
 class Blend(FuserBase):
@@ -62,6 +63,7 @@ def main() -> int:
     ap.add_argument("--predictions", type=Path, help="default DATASET/benchmark/predictions")
     ap.add_argument("--noise", default="0,0.5")
     args = ap.parse_args()
+    print_load("bench_fusers")
     torch.set_num_threads(1)
     pred = args.predictions or args.dataset / "benchmark" / "predictions"
     levels = [float(x) for x in args.noise.split(",")]

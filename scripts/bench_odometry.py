@@ -15,11 +15,17 @@ within the decode budget), measures each frame pair's ego motion with the TRUE c
   true/vis the same with the true speed.
 
 Targets: forward median <= 2 %, yaw median <= 0.05 deg/frame, over all pairs of all clips
-(the brief's) and, stricter, per clip.  The defaults (seeds 100-107) are held out: the settings
+(the brief's) and, stricter, per clip.
+
+``--lags 0,1.5,3`` also renders every clip with a GPS receiver that many seconds late (synth
+``--gps-lag``) and reports the lag the scale check's pairs give (``gps_lag``, tuned on seeds
+50-53): where the speed changes enough for a verdict, the error (target: within 0.2 s), and
+why there is none elsewhere.  The defaults (seeds 100-107) are held out: the settings
 were tuned on seeds 50-53.
 
     .venv/bin/python scripts/bench_odometry.py                 # 8 clips, 640x360, 20 s, seeds 100-107
     .venv/bin/python scripts/bench_odometry.py --seed 50 --clips 4 --cache /tmp/odo --json out.json
+    .venv/bin/python scripts/bench_odometry.py --lags 0,1.5,3 --cache /tmp/odo
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ import math
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -38,12 +45,15 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bddmap.calibration.candidates import _FrameSampler  # noqa: E402
-from bddmap.calibration.odometry import GroundOdometry, OdometryConfig, frame_pairs, measure_pairs, read_runs  # noqa: E402
+from bddmap.calibration.odometry import (GroundOdometry, OdometryConfig, frame_pairs, gps_lag, measure_pairs,  # noqa: E402
+                                         read_runs)
 from bddmap.core.errors import RejectedClip  # noqa: E402
 from bddmap.ingest.stage import ingest  # noqa: E402
 from bddmap.synth import SCENARIOS  # noqa: E402
 from bddmap.synth.options import add_synth_options, cached_clip  # noqa: E402
+from bddmap.trajectory.config import TrajectoryConfig  # noqa: E402
 from bddmap.trajectory.stage import run_stage as run_trajectory  # noqa: E402
+from benchlib import print_load  # noqa: E402  (scripts/benchlib.py)
 
 TARGETS = {"forward_pct": 2.0, "yaw_deg_per_frame": 0.05}
 
@@ -184,9 +194,82 @@ def print_summary(s: dict) -> None:
           + f"  (forward <= {TARGETS['forward_pct']} %, yaw <= {TARGETS['yaw_deg_per_frame']} deg/frame)")
 
 
+def lag_clip(cache: Path, k: int, lag: float, args, cfg: OdometryConfig) -> dict:
+    """The GPS lag estimate (``gps_lag``, from the pairs the scale check measures, with the TRUE camera)
+    of clip ``k`` rendered with a receiver ``lag`` s late (synth ``--gps-lag``)."""
+    seed = args.seed + k
+    scenario = SCENARIOS[k % len(SCENARIOS)]
+    rec = cached_clip(cache, seed, scenario, args, **({"gps_lag": float(lag)} if lag else {}))
+    row = {"seed": seed, "scenario": scenario, "lag": lag}
+    ing = ingest(rec["video"], info=rec["info"], clip_dir=Path(rec["video"]).parents[1] / "clips" / rec["clip_id"])
+    try:
+        traj = run_trajectory(ing.clip).trajectory
+    except RejectedClip as e:
+        return {**row, "rejected": e.reason}
+    cam = json.loads(Path(rec["camera"]).read_text())
+    fps, v = float(traj.fps), np.asarray(traj.speed, float)
+    sampler = _FrameSampler(rec["video"])
+    try:
+        frames, _ = read_runs(sampler, traj, len(v), cfg)
+    finally:
+        sampler.close()
+    odo = GroundOdometry(cam["K"], cam["camera_from_ego"], (cam["width"], cam["height"]), cam["hood_rows"], cfg)
+    meas = measure_pairs(frames, frame_pairs(frames, v, fps, cfg), odo)
+    row.update(gps_lag(meas, v, fps, cfg))
+    _, poses, _ = true_poses(rec["poses"])
+    row["track_error_m"] = track_error(traj, poses)
+    if row["seconds"] is not None:  # the estimate applied (--gps-lag): the trajectory again
+        try:
+            fixed = run_trajectory(ing.clip, replace(TrajectoryConfig(), gps_lag_s=row["seconds"]), force=True).trajectory
+            row["track_error_fixed_m"] = track_error(fixed, poses)
+        except RejectedClip as e:
+            row["fixed_rejected"] = e.reason
+        run_trajectory(ing.clip, force=True)  # the clip folder as it was
+    return row
+
+
+def track_error(traj, poses: np.ndarray) -> float:
+    """Median distance of the trajectory's poses from the true ones after removing their mean offset (the
+    GPS's constant error, which a lag does not cause)."""
+    d = np.stack([np.asarray(traj.x) - poses[:, 0], np.asarray(traj.y) - poses[:, 1]], 1)
+    return round(float(np.median(np.hypot(*(d - d.mean(0)).T))), 3)
+
+
+def print_lags(rows: list[dict]) -> dict:
+    """Per clip and lag: the estimate or why there is none; then the summary (returned)."""
+    print(f"\n{'seed':>5} {'scenario':<13} {'lag s':>6} {'found s':>8} {'error s':>8} {'sharp':>6} {'pairs':>5} "
+          f"{'track m':>8} {'fixed m':>8}  why")
+    for r in rows:
+        if "rejected" in r:
+            print(f"{r['seed']:>5} {r['scenario']:<13} {r['lag']:>6.1f}  rejected ({r['rejected']})")
+            continue
+        found = r["seconds"]
+        err = None if found is None else found - r["lag"]
+        print(f"{r['seed']:>5} {r['scenario']:<13} {r['lag']:>6.1f} {'-' if found is None else f'{found:+.2f}':>8} "
+              f"{'-' if err is None else f'{err:+.2f}':>8} {r['sharpness'] or 0:>6.2f} {r['pairs']:>5} "
+              f"{r['track_error_m']:>8.2f} {r.get('track_error_fixed_m', float('nan')):>8.2f}  {r['why']}")
+    got = [abs(r["seconds"] - r["lag"]) for r in rows if r.get("seconds") is not None]
+    s = {"clips": len(rows), "observable": len(got), "within_0.2s": sum(e <= 0.2 for e in got),
+         "median_error_s": round(float(np.median(got)), 3) if got else None, "max_error_s": round(max(got), 3) if got else None,
+         "warned_wrongly": sum(1 for r in rows if r.get("seconds") is not None and abs(r["seconds"] - r["lag"]) > 0.5)}
+    fixed = [(r["track_error_m"], r["track_error_fixed_m"]) for r in rows if "track_error_fixed_m" in r]
+    if fixed:
+        s["track_error_m"] = {"before": round(float(np.median([a for a, _ in fixed])), 3),
+                              "after": round(float(np.median([b for _, b in fixed])), 3)}
+        print(f"with the estimate applied (--gps-lag): median track error (about the mean offset) "
+              f"{s['track_error_m']['before']} -> {s['track_error_m']['after']} m over those {len(fixed)} clip runs")
+    print(f"GPS lag: observable on {s['observable']} of {s['clips']} clip runs, {s['within_0.2s']} of them within 0.2 s "
+          f"(target), |error| median {s['median_error_s']} s, max {s['max_error_s']} s; estimates off by more than 0.5 s: "
+          f"{s['warned_wrongly']}")
+    return s
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     add_synth_options(ap, size="640x360", duration=20.0, seed=100, clips=8)
+    ap.add_argument("--lags", default="", metavar="S,S,..",
+                    help="also render every clip with these GPS lags (synth --gps-lag) and report the lag the scale "
+                         "check's pairs give (gps_lag); e.g. 0,1.5,3")
     ap.add_argument("--cache", type=Path, help="folder that keeps the generated clips between runs (default: a temp folder)")
     ap.add_argument("--json", type=Path, metavar="OUT", help="also write the results here")
     return ap.parse_args(argv)
@@ -194,6 +277,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    print_load("bench_odometry")
     cfg = OdometryConfig()
     tmp = None
     cache = args.cache
@@ -208,14 +292,18 @@ def main(argv=None) -> int:
         for k in range(args.clips):
             rows.append(bench_clip(cache, k, args, cfg))
             print_row(rows[-1])
+        s = summarise(rows)
+        print_summary(s)
+        lags = [float(x) for x in args.lags.split(",") if x.strip()]
+        lag_rows = [lag_clip(cache, k, lag, args, cfg) for lag in lags for k in range(args.clips)]
+        lag_summary = print_lags(lag_rows) if lag_rows else None
     finally:
         if tmp is not None:
             tmp.cleanup()
-    s = summarise(rows)
-    print_summary(s)
     if args.json:
-        args.json.write_text(json.dumps({"rows": rows, "summary": s, "size": list(args.size), "duration": args.duration,
-                                         "config": cfg.to_json()}, indent=1))
+        args.json.write_text(json.dumps({"rows": rows, "summary": s, "lags": lag_rows, "lag_summary": lag_summary,
+                                         "size": list(args.size), "duration": args.duration, "config": cfg.to_json()},
+                                        indent=1))
     return 0
 
 

@@ -35,6 +35,7 @@ from bddmap.pixelmap.ipm import PixelmapConfig, build_mosaic
 from bddmap.pixelmap.quality import marking_alignment
 from bddmap.core.video import VideoReader
 from bddmap.synth.options import add_synth_options, size_text, synth_argv
+from benchlib import print_load  # noqa: E402  (scripts/benchlib.py)
 
 
 def decode_only(video: Path) -> tuple[float, int]:
@@ -72,6 +73,7 @@ def main() -> int:
     ap.add_argument("--workdir", type=Path, default=None, help="keep the clip here (default: a temp folder)")
     ap.add_argument("--repeat", type=int, default=3, help="alternate (a) and (b) this many times; medians (default 3)")
     args = ap.parse_args()
+    print_load("bench_pixelmap")
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_pixelmap_"))
     bddmap = [sys.executable, "-m", "bddmap"]
     if not (work / "videos").is_dir():

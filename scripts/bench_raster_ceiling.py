@@ -36,6 +36,7 @@ from bddmap.metrics.iou import IoUAccumulator, confusion, counts_from_confusion,
 from bddmap.nemo.data import raster_style
 from bddmap.synth import plan
 from bddmap.synth.config import SynthConfig
+from benchlib import print_load  # noqa: E402  (scripts/benchlib.py)
 
 HALF_WIDTH = 5.25  # road half-width (m): three 3.5 m lanes
 RADIUS = 40.0  # the curve's radius (m)
@@ -101,6 +102,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--synth", type=int, default=3, help="bddmap synth worlds (default 3; 0: none)")
     args = ap.parse_args()
+    print_load("bench_raster_ceiling")
     rng = np.random.default_rng(args.seed)
     sets = [(f"{args.roads} hand-made roads", [road(rng) for _ in range(args.roads)])]
     if args.synth:

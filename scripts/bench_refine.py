@@ -44,6 +44,7 @@ from bddmap.pixelmap.ipm import PixelmapConfig
 from bddmap.pixelmap.stage import run_stage
 from bddmap.pixelmap.quality import marking_alignment
 from bddmap.synth.options import add_synth_options, synth_argv
+from benchlib import print_load  # noqa: E402  (scripts/benchlib.py)
 
 SETTINGS = {"default": [], "poor": ["--gps-sigma", "4", "--gps-tau", "10"]}
 
@@ -156,6 +157,7 @@ def main() -> int:
     ap.add_argument("--true-calibration", action="store_true",
                     help="build both maps with the true camera (isolates the pose errors from the calibration's)")
     args = ap.parse_args()
+    print_load("bench_refine")
     for setting in args.settings:
         root = args.workdir / setting
         rows = []

@@ -46,6 +46,7 @@ from bddmap.nemo.baselines import Maxpool, Overwrite, RangeWeightedMean
 from bddmap.nemo.predictions import ground_truth_path
 from bddmap.nemo.stream import StreamFuser
 from bddmap.nemo.register import SEQUENCE, Registration, refine_pose, refine_trajectory
+from benchlib import print_load  # noqa: E402  (scripts/benchlib.py)
 
 
 def ego_errors(est: np.ndarray, true: np.ndarray) -> np.ndarray:
@@ -126,6 +127,7 @@ def parse_args():
                          f"{SEQUENCE.prior:g}:{SEQUENCE.radius:g}; 0.5:1.2 was the one before the sigma estimate)")
     ap.add_argument("--poses-only", action="store_true", help="only the pose-error table")
     args = ap.parse_args()
+    print_load("bench_registration")
     try:
         ks = [int(k) for k in args.neighbours.split(",")]
         if min(ks) < 1:

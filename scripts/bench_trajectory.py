@@ -25,6 +25,7 @@ from bddmap.core.errors import RejectedClip
 from bddmap.core.geometry import wrap_angle
 from bddmap.ingest.info import read_info
 from bddmap.trajectory.stage import compute_trajectory
+from benchlib import print_load  # noqa: E402  (scripts/benchlib.py)
 
 
 def main() -> int:
@@ -32,6 +33,7 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=30)
     ap.add_argument("--quirks", action="store_true", help="repeated fixes and stops (real-phone quirks)")
     args = ap.parse_args()
+    print_load("bench_trajectory")
     tmp = Path(tempfile.mkdtemp(prefix="bench_traj_"))
     rows, rejected = [], {}
     for scen in ("straight", "curve", "mixed"):

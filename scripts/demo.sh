@@ -3,8 +3,8 @@
 #   1. bddmap synth: a 20 s 1280x720 BDD-like clip with ground truth      -> demo/videos, demo/info, demo/truth
 #   2. bddmap build-pixelmap: trajectory, calibration, pixel map, elements -> demo/clips/<id>/
 #   3. bddmap export, all five formats                                     -> demo/export/<format>/
-#   4. a tiny synthetic dataset, frontend + NeMO trained for a few seconds, and the benchmark
-#      (scripts/make_synth_dataset.py)                                     -> demo/bench/dataset/benchmark/
+#   4. a small synthetic dataset and the benchmark of Overwrite, Maxpool and NeMO with the weights bddmap
+#      ships (scripts/make_synth_dataset.py --shipped; bddmap/weights/MODEL_CARD.md) -> demo/bench/dataset/benchmark/
 # Steps 1-3 show their progress bars; step 4 prints a line per sub-step with the time since it began
 # (its full output: demo/bench.log). At the end: the scene-level All mIoU of Overwrite, Maxpool and NeMO.
 # Idempotent: existing outputs are reused (exports included), up-to-date stages are skipped.
@@ -48,11 +48,11 @@ bench_lines() {  # make_synth_dataset's output into the log; here its sub-steps 
         esac
     done
 }
-echo "[4/4] a tiny benchmark dataset (4 clips), frontend and NeMO trained ~20 s each, the benchmark" \
+echo "[4/4] a small benchmark dataset (3 clips, 2 of them scored) and the benchmark with the shipped weights" \
      "(a few minutes; full log $out/bench.log)"
 : >"$out/bench.log"
-PYTHONUNBUFFERED=1 .venv/bin/python scripts/make_synth_dataset.py --out "$out/bench" --train 3 --val 1 --duration 11 --size 320x180 \
-    --frontend-minutes 0.3 --fusion-minutes 0.3 --seed 2000 --progress | bench_lines \
+PYTHONUNBUFFERED=1 .venv/bin/python scripts/make_synth_dataset.py --out "$out/bench" --train 1 --val 2 --duration 12 \
+    --size 640x360 --seed "${DEMO_BENCH_SEED:-2000}" --shipped --progress | bench_lines \
     || { tail -n 20 "$out/bench.log"; exit 1; }
 bench="$out/bench/dataset/benchmark"
 echo
@@ -65,7 +65,7 @@ done
 echo "  exports:                         $out/export/{bddmap,nuscenes,labelme,geojson,masks}/$id/"
 echo "  review it:                       .venv/bin/bddmap review $clip"
 echo "  tables + figures:                $bench/results.md, $(cd "$bench" && ls ./*.png | sed 's|^\./||' | tr '\n' ' ')"
-echo "  benchmark (tiny, seconds of training; for the reference run see README):"
+echo "  benchmark (the shipped weights, bddmap/weights/MODEL_CARD.md, on scenes they were not trained on):"
 .venv/bin/python - "$bench/results.json" <<'EOF'
 import json
 import sys
@@ -82,9 +82,15 @@ base = max((k for k in ("Overwrite", "Maxpool") if k in a), key=lambda k: a[k], 
 if "NeMO" in a and base:
     d = a["NeMO"] - a[base]
     how = "about the same as" if abs(d) < 0.5 else f"{abs(d):.1f} points {'above' if d > 0 else 'below'}"
-    print(f"    In words: NeMO's fused map scores {how} the better hand-made fusion ({base}); with {n} "
-          f"scene{'s' if n != 1 else ''} and seconds of training this shows that the pipeline runs, not how well "
-          "NeMO fuses.")
+    print(f"    In words: on these {n} new synthetic scene{'s' if n != 1 else ''}, NeMO's fused map scores {how} the "
+          f"better hand-made fusion ({base}).")
+    try:
+        card = json.load(open("bddmap/weights/card.json"))["benchmark"]
+        ref = card["scene_all"]["0"]
+        print(f"    The reference run's {card['scenes']} validation scenes (bddmap/weights/MODEL_CARD.md), pose noise 0: "
+              + ", ".join(f"{k} {ref[k]:.1f}" for k in ("Overwrite", "Maxpool", "NeMO") if ref.get(k) is not None) + ".")
+    except (OSError, KeyError, ValueError):
+        pass
 row = r["comparisons"]["scene"].get(lv, {}).get(f"nemo - {base.lower()}") if base else None
 if row and n >= 5:
     print(f"    NeMO - {base}: {row['delta']:+.1f}, 95 % interval [{row['ci95'][0]:+.1f}, {row['ci95'][1]:+.1f}] "

@@ -15,7 +15,7 @@
 5. ``bddmap benchmark --register`` on the val split: Overwrite, Maxpool, NeMO at pose noise 0, 0.1,
    0.5, each also at the poses refined by frame-to-frame registration (rows "+ reg").
 
-    .venv/bin/python scripts/make_synth_dataset.py --out runs/synth [--train 40 --val 8] [--full]
+    .venv/bin/python scripts/make_synth_dataset.py --out runs/synth [--train 40 --val 8] [--full] [--shipped]
 
 Defaults: 40 training + 8 validation scenes of 20 s at 640x360, frontend 12 min and fusion
 8 epochs (25 min here) of training (from scratch 45.4 min here, measured on an idle machine;
@@ -84,6 +84,9 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--keep-frontend", action="store_true",
                     help="reuse DATASET/checkpoints/frontend.pt when it exists (train only the fusion)")
     ap.add_argument("--skip-train", action="store_true", help="only Overwrite and Maxpool (no NeMO) in the benchmark")
+    ap.add_argument("--shipped", action="store_true",
+                    help="train nothing: benchmark the weights bddmap ships (bddmap/weights/MODEL_CARD.md), as "
+                         "make demo does")
     ap.add_argument("--no-augment", action="store_true",
                     help="train the frontend without --augment (mirrored frames, brightness/contrast jitter); "
                          "augmenting gains ~2 points of frontend val mIoU on the default dataset")
@@ -98,6 +101,8 @@ def parse_args() -> argparse.Namespace:
     args = ap.parse_args()
     if args.fusion_epochs is None and args.fusion_minutes is None:
         args.fusion_epochs = 8
+    if args.shipped and (args.skip_train or args.keep_frontend):
+        ap.error("--shipped trains nothing: it excludes --skip-train and --keep-frontend")
     if args.skip_train and (args.prior or args.lovasz is not None):
         ap.error("--prior and --lovasz belong to the fusion, which --skip-train does not train")
     args.prior = args.prior or "gated"
@@ -168,9 +173,12 @@ def main() -> int:
     n = args.train + args.val
     make_clips(args, src, n)
     build_and_annotate(args, src, ds, n)
-    methods, extra = train(args, ds)
-    sh("benchmark", ds, "--split", "val", "--methods", methods, "--noise", args.noise,
-       "--frontend", ds / "checkpoints" / "frontend.pt", *extra, "--register", *quiet(args))
+    if args.shipped:  # bddmap benchmark without --frontend and --checkpoint: the shipped weights
+        sh("benchmark", ds, "--split", "val", "--noise", args.noise, "--register", *quiet(args))
+    else:
+        methods, extra = train(args, ds)
+        sh("benchmark", ds, "--split", "val", "--methods", methods, "--noise", args.noise,
+           "--frontend", ds / "checkpoints" / "frontend.pt", *extra, "--register", *quiet(args))
     print((ds / "benchmark" / "results.md").read_text())
     print(f"make_synth_dataset: done in {(time.time() - t0) / 60:.1f} min; results in {ds / 'benchmark'}")
     return 0

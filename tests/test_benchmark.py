@@ -280,11 +280,11 @@ def test_not_an_npz_and_missing_scene(tmp_path, capsys):
     ["--methods", "nemo"],  # nemo needs --checkpoint
     ["--noise", "0,-1"],
     ["--ablation", "no_such=x.pt"],
-    [],  # neither --predictions nor --frontend
+    ["--checkpoint", "x.pt"],  # a NeMO checkpoint, but neither --predictions nor --frontend
 ])
 def test_usage_errors_exit_2(tmp_path, argv, capsys):
     ds, pred = make_dataset(tmp_path, n_scenes=1)
-    src = ["--predictions", str(pred)] if argv else []
+    src = ["--predictions", str(pred)] if argv[0] != "--checkpoint" else []
     try:
         rc = main(["benchmark", str(ds), *src, *argv, "--quiet"])
     except SystemExit as e:  # argparse
@@ -507,3 +507,29 @@ def test_ablation_trained_on_another_grid_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert rc == 1 and "\n" not in err and "nolsa.pt" in err and "nemo.pt" in err, err
     assert "100 x 100 cells @ 0.3 m" in err and "40 x 40 cells @ 0.25 m" in err
+
+
+def test_a_frame_prepared_once_fuses_as_before():
+    """The benchmark keeps each frame's NeMO.prepare (LSA) for every pose it is fused at: the same maps."""
+    from bddmap.benchmark.scoring import _fuse
+    from bddmap.nemo import NeMO, preset
+
+    torch.manual_seed(0)
+    grid = BevGrid(rows=24, cols=24, resolution=0.5)
+    model = NeMO(preset("cpu"))
+    for p in model.parameters():  # no zero layers: every part of the network matters
+        torch.nn.init.normal_(p, std=0.3)
+    n = 5
+    probs = [torch.softmax(torch.randn(4, 24, 24) * 2, 0) for _ in range(n)]
+    masks = [torch.rand(24, 24) > 0.2 for _ in range(n)]
+    poses = np.array([[1.0 * t, 0.2 * t, 0.05 * t] for t in range(n)])
+    bounds = (-5.0, -10.0, 20.0, 10.0)
+    plain = _fuse(model, probs, masks, poses, grid, bounds)
+    cache: list = []
+    first = _fuse(model, probs, masks, poses, grid, bounds, cache)
+    assert len(cache) == n
+    again = _fuse(model, probs, masks, poses + np.array([0.3, -0.2, 0.02]), grid, bounds, cache)  # other poses
+    other = _fuse(model, probs, masks, poses + np.array([0.3, -0.2, 0.02]), grid, bounds)
+    for a, b in ((plain, first), (other, again)):
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert not np.array_equal(plain[1], other[1])  # the poses matter: the test can fail

@@ -110,3 +110,72 @@ def test_a_clip_whose_gps_speed_is_scaled_warns_and_strict_rejects_it(synth_clip
     rec = json.loads((out / "clip.json").read_text())
     assert rec["status"] == "rejected" and rec["rejection"]["reason"] == "scale_disagreement"
     assert not (out / "calibration.json").exists()
+
+
+# ------------------------------------------------------------------ the GPS lag
+def _lagged_pairs(lag: float, fps: float = 30.0, n: int = 600, runs=(60, 180, 300, 420, 540), ramp: bool = True):
+    """Pairs measured on the road (the true speed) and the trajectory's speed of a receiver ``lag`` s late."""
+    from bddmap.calibration.odometry import PairMotion
+
+    t = np.arange(n) / fps
+    v_true = np.clip(t - 2.0, 0.0, 8.0) + 2.0 if ramp else np.full(n, 9.0)  # 2 m/s, then +1 m/s^2 to 10 m/s
+    v_gps = np.interp(t - lag, t, v_true)  # stamped t: the speed of t - lag
+    dist = np.concatenate([[0.0], np.cumsum((v_true[1:] + v_true[:-1]) / 2)]) / fps
+    motions = [PairMotion(a, a + 4, float(dist[a + 4] - dist[a]), 0.0, 0.0, 20.0, True)
+               for r in runs for a in range(r, r + 6)]
+    return motions, v_gps, fps
+
+
+@pytest.mark.parametrize("lag", [0.0, 1.2, 2.5, -0.8])
+def test_the_gps_lag_is_found_where_the_speed_changes(lag):
+    from bddmap.calibration.odometry import gps_lag, lag_warning
+
+    motions, v_gps, fps = _lagged_pairs(lag)
+    rec = gps_lag(motions, v_gps, fps)
+    assert rec["observable"] and rec["seconds"] == pytest.approx(lag, abs=0.05), rec
+    assert rec["runs"] == 5 and rec["pairs"] == 30
+    w = lag_warning(rec)
+    assert (w is not None) == (abs(lag) >= 0.5)
+    if w:
+        assert f"--gps-lag {rec['seconds']:g}" in w and ("lags" if lag > 0 else "leads") in w
+
+
+def test_a_constant_speed_or_one_run_says_nothing_about_the_lag():
+    from bddmap.calibration.odometry import gps_lag
+
+    motions, v_gps, fps = _lagged_pairs(1.5, ramp=False)
+    rec = gps_lag(motions, v_gps, fps)
+    assert not rec["observable"] and rec["seconds"] is None and "speed changes too little" in rec["why"]
+    motions, v_gps, fps = _lagged_pairs(1.5, runs=(300,))
+    rec = gps_lag(motions + motions[:5], v_gps, fps)
+    assert not rec["observable"] and "runs only" in rec["why"]
+
+
+def test_a_lagging_gps_is_measured_warned_and_fixed_with_gps_lag(synth_clip, tmp_path, capsys):
+    """A receiver 1.5 s late (synth --gps-lag 1.5) on a drive that stops and starts: the calibration
+    measures the lag and says how to fix it; with --gps-lag the trajectory follows the true path."""
+    clip = synth_clip(seed=52, duration=20.0, width=640, height=360, scenario="straight", gps_lag=1.5)
+    out = tmp_path / "clip"
+    args = ["calibrate", str(clip.video), "--info", str(clip.info), "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    doc = json.loads((out / "calibration.json").read_text())
+    validate("calibration", doc)
+    lag = doc["quality"]["gps_lag"]
+    assert lag["observable"] and lag["seconds"] == pytest.approx(1.5, abs=0.25), lag
+    assert f"--gps-lag {lag['seconds']:g}" in err and "lags the video" in err
+    poses, _, _ = truth(clip)
+
+    def error():
+        f = json.loads((out / "trajectory.json").read_text())["frames"]
+        d = np.stack([np.asarray(f["x"]) - poses[:, 0], np.asarray(f["y"]) - poses[:, 1]], 1)
+        return float(np.median(np.hypot(*(d - d.mean(0)).T)))  # the GPS's constant offset aside
+
+    before = error()
+    assert main(args + ["--gps-lag", str(lag["seconds"]), "--force"]) == 0
+    err = capsys.readouterr().err
+    again = json.loads((out / "calibration.json").read_text())["quality"]["gps_lag"]
+    assert "--gps-lag" not in err and (not again["observable"] or abs(again["seconds"]) < 0.3), again
+    assert error() < 0.3 * before
+    traj = json.loads((out / "trajectory.json").read_text())
+    assert traj["produced_by"]["config"]["trajectory"]["gps_lag_s"] == lag["seconds"]

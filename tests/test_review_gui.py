@@ -490,3 +490,34 @@ def test_large_map_opens_quickly(qtbot, tmp_path):
     warned = []
     win._warn = lambda title, text: warned.append(text)
     assert win.show_frame_at((100.0, 100.0)) is None and "trajectory.json" in warned[0]
+
+
+def test_the_least_confident_preannotations_come_first(qtbot, clip):
+    """The label list starts with the doubtful pre-annotations and shows each one's confidence; doubtful
+    shapes get yellow vertices; opening and saving without an edit changes nothing."""
+    from annotation_tool.documents import DOUBTFUL
+
+    path = clip / "elements.json"
+    doc = json.loads(path.read_text())
+    n = len(doc["elements"])
+    assert n >= 3
+    for k, e in enumerate(doc["elements"]):  # confidences that are not in file order: the last is the most doubtful
+        e["confidence"] = round(0.9 - 0.8 * k / (n - 1), 3)
+    path.write_text(json.dumps(doc))
+    want = sorted(load_annotation(path).elements, key=lambda e: e.confidence)
+    win = _open(qtbot, clip)
+    items = list(win._docks.label_list)
+    got = [it.shape().other_data["bddmap"]["id"] for it in items]
+    assert got == [e.id for e in want]
+    for it, e in zip(items, want):
+        assert it.text().endswith(f"{e.confidence:.2f}")
+        assert ("(doubtful)" in it.text()) == (e.confidence < DOUBTFUL)
+        yellow = it.shape().vertex_fill_color.getRgb()[:3] == (255, 210, 0)
+        assert yellow == (e.confidence < DOUBTFUL)
+    assert any(e.confidence < DOUBTFUL for e in want) and any(e.confidence >= DOUBTFUL for e in want)
+    assert win.save_annotation().ok  # the first annotation.json of the clip
+    res = win.save_annotation()
+    assert res.ok and not res.changed  # listed in another order than annotation.json, but the same elements
+    win.close()
+    again = open_review(clip)
+    assert not again.recovered  # the draft, in confidence order, holds no unsaved edit

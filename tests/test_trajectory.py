@@ -172,6 +172,28 @@ def test_gap_at_the_start_of_the_video(tmp_path):
     assert e.value.reason == "gps_gap"
 
 
+def test_fixes_that_start_late_map_with_the_gps_lag(tmp_path):
+    """A receiver 3.3 s late (its fixes start 3.3 s into the video and end 2.3 s after it, as in a real
+    BDD100K file): rejected with the hint, mapped with --gps-lag 3.3 at the true positions."""
+    lag = 3.3
+    true = drive(duration=25.0, start_offset=0.0)  # where the car was at 0, 1, 2 ... s
+    locs = [{**l, "timestamp": l["timestamp"] + int(lag * 1000)} for l in true]  # stamped 3.3 s late
+    locs = [l for l in locs if l["timestamp"] <= START_MS + 22_300]
+    p = info_file(tmp_path / "i.json", locs)
+    with pytest.raises(RejectedClip, match=r"before the first fix \(if the GPS runs late, --gps-lag 3.3") as e:
+        traj(p)
+    assert e.value.reason == "gps_gap"
+    t = traj(p, gps_lag_s=lag)
+    x = 10.0 * np.arange(t.frame_count) / FPS  # the true distance along the heading
+    along = t.x * np.cos(0.3) + t.y * np.sin(0.3)
+    assert np.max(np.abs(along - x)) < 1.0
+    late = traj(info_file(tmp_path / "j.json", [l for l in locs if l["timestamp"] >= START_MS + 3300]),
+                gps_lag_s=lag)  # the same, the fixes before the video dropped: still mapped
+    assert late.frame_count == t.frame_count
+    with pytest.raises(RejectedClip, match=r"after the last fix \(at most 5.3 s allowed\)"):  # 5.3 = 2 + the lag
+        traj(info_file(tmp_path / "k.json", [l for l in locs if l["timestamp"] <= START_MS + 14_000]), gps_lag_s=lag)
+
+
 def test_thresholds_are_configurable(tmp_path):
     p, duration = crafted_info(tmp_path, "gps_gap")
     t = traj(p, duration=duration, max_gap_s=6.0)

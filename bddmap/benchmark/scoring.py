@@ -152,14 +152,18 @@ def _score_frontend(out: SceneScore, preds: BevPredictions, gt_ego: np.ndarray) 
             confusion(front[:, rows], gt_ego[:, rows], mask[:, rows]))
 
 
-def _fuse(fuser, probs_t: list, mask_t: list, poses, bev: BevGrid, bounds) -> tuple[np.ndarray, np.ndarray]:
+def _fuse(fuser, probs_t: list, mask_t: list, poses, bev: BevGrid, bounds, prepared: list | None = None
+          ) -> tuple[np.ndarray, np.ndarray]:
     """Fuse the frames in order at ``poses``: (each frame's ego labels right after its step, the final
-    map's labels on the scene grid)."""
+    map's labels on the scene grid).  ``prepared``: the fuser's per-frame processing of each frame
+    (``StreamFuser.prepare``), filled on the first call and reused by the next ones (other poses)."""
     n = len(probs_t)
     s = fuser.stream(bev)
     ego = np.zeros((n, bev.rows, bev.cols), np.uint8)
     for t in range(n):
-        s.step(probs_t[t], poses[t], mask_t[t])
+        if prepared is not None and len(prepared) == t:
+            prepared.append(s.prepare(probs_t[t], mask_t[t]))
+        s.step(probs_t[t], poses[t], mask_t[t], None if prepared is None else prepared[t])
         ego[t] = labels_from_probs(s.read_ego(poses[t]).numpy())
     pm, seen = s.render(bounds, bev.resolution, return_mask=True)
     return ego, labels_from_probs(pm.numpy(), seen.numpy())
@@ -193,6 +197,7 @@ def score_scene(preds: BevPredictions, ann: Annotation, fusers: dict, levels: li
     n = len(preds)
     probs_t = [torch.from_numpy(np.ascontiguousarray(preds.probs[t], dtype=np.float32)) for t in range(n)]
     mask_t = [torch.from_numpy(np.ascontiguousarray(preds.mask[t])) for t in range(n)]
+    prepared: dict = {}  # fuser -> its per-frame processing of the scene's frames, shared by every level
     for li, sigma in enumerate(levels):
         measured = (noise or pose_noise)(preds.poses, sigma, noise_rng(seed, preds.clip_id, sigma))
         key = level_key(sigma)
@@ -203,7 +208,7 @@ def score_scene(preds: BevPredictions, ann: Annotation, fusers: dict, levels: li
                 refined[reg] = _refine(out, preds, measured, reg, key)
             t1 = time.perf_counter()
             ego, lab = _fuse(fuser, probs_t, mask_t, measured if reg is None else refined[reg], preds.bev_grid,
-                             truth.bounds)
+                             truth.bounds, prepared.setdefault(id(fuser), []))
             t2 = time.perf_counter()
             out.counts[("ego", key, name)] = counts_from_confusion(confusion(ego, truth.gt_ego, preds.mask))
             out.counts[("scene", key, name)] = counts_from_confusion(confusion(lab, truth.gt_scene, truth.region))

@@ -37,8 +37,8 @@ import numpy as np
 from ..core.progress import progress
 from ..pixelmap.registration import BevCamera, RefineConfig, feather, phase_correlate, register_pair
 
-__all__ = ["OdometryConfig", "PairMotion", "GroundOdometry", "frame_pairs", "measure_pairs", "read_runs", "run_starts",
-           "scale_check", "scale_summary", "scale_warning", "speed_ratio"]
+__all__ = ["OdometryConfig", "PairMotion", "GroundOdometry", "frame_pairs", "gps_lag", "lag_warning", "measure_pairs", "quality_warnings",
+           "read_runs", "run_starts", "scale_check", "scale_summary", "scale_warning", "speed_ratio"]
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,12 @@ class OdometryConfig:
     max_yaw_deg: float = 3.0  # ECC rotations beyond this are not believed
     min_pairs: int = 10  # fewer measured pairs: no verdict
     max_ratio_error: float = 0.10  # |GPS / visual speed - 1| beyond this: a warning (--strict: scale_disagreement)
+    # ---- the GPS lag (gps_lag): the time shift that best lines the GPS speed up with the visual one
+    max_lag_s: float = 4.0  # searched within +-this
+    lag_step_s: float = 0.02  # in steps of this
+    min_lag_runs: int = 2  # pairs from at least this many runs (times spread over the clip) ...
+    min_lag_sharpness: float = 1.3  # ... and the misfit 0.5 s either side of the best shift at least this x the best: else unobservable
+    warn_lag_s: float = 0.5  # an observable lag at least this large: a warning (rerun with --gps-lag)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -275,18 +281,88 @@ def speed_ratio(motions, speed, fps: float, config: OdometryConfig = OdometryCon
     return {**out, "why": "ok" if out["agrees"] else f"GPS / visual speed {med:.2f} is off by more than {100 * config.max_ratio_error:g} %"}
 
 
+def gps_lag(motions, speed, fps: float, config: OdometryConfig = OdometryConfig()) -> dict:
+    """The lag of the GPS behind the video, from the measured pairs: the shift ``d`` (s) for which the
+    trajectory's speed at ``t + d`` best matches the visual speed at ``t`` (a lagging receiver stamps
+    at ``t`` what happened at ``t - lag``, so ``d`` = lag > 0).
+
+    For each ``d`` in +-``max_lag_s`` (steps of ``lag_step_s``): the mean absolute difference between
+    each pair's visual speed and the trajectory's speed at the pair's middle + ``d`` (clamped at the
+    clip's ends), the latter times their median ratio (a scale error is the scale check's, not a
+    lag), over the median visual speed.  The best ``d`` counts only when the pairs come from at least
+    ``min_lag_runs`` runs (times spread over the clip) and the misfit 0.5 s either side is at least
+    ``min_lag_sharpness`` x the best: a speed that hardly changes over the pairs says nothing about a
+    lag.  (The heading was tried as a second signal and made it worse: the trajectory smoother's own
+    heading lag on curves dominates.)  Returns ``quality.gps_lag``: ``seconds`` (None when not
+    observable), ``observable``, ``best_s``, ``sharpness``, ``pairs``, ``runs``, ``max_s``, ``why``.
+    """
+    cfg = config
+    speed = np.asarray(speed, float)
+    n = len(speed)
+    ms = [m for m in motions if m.b < n and m.b > m.a and m.distance > 0]
+    out = {"seconds": None, "observable": False, "best_s": None, "sharpness": None, "pairs": len(ms), "runs": 0,
+           "max_s": cfg.max_lag_s}
+    if len(ms) < cfg.min_pairs:
+        return {**out, "why": f"only {len(ms)} frame pairs measured (need {cfg.min_pairs})"}
+    a = np.array([m.a for m in ms], float)
+    b = np.array([m.b for m in ms], float)
+    v_vis = np.array([m.distance * fps / (m.b - m.a) for m in ms])  # m/s over each pair
+    runs = int(np.count_nonzero(np.diff(np.sort(a)) > cfg.max_gap) + 1)
+    out["runs"] = runs
+    frames = np.arange(n, dtype=float)
+    mid = (a + b) / 2.0
+    shifts = np.arange(-cfg.max_lag_s, cfg.max_lag_s + 1e-9, cfg.lag_step_s)
+    misfit = np.empty(len(shifts))
+    v_scale = max(float(np.median(v_vis)), 0.5)
+    for k, d in enumerate(shifts):
+        g = np.interp(mid + d * fps, frames, speed)  # the GPS speed d later (clamped at the clip's ends)
+        ratio = float(np.median(v_vis / np.maximum(g, 0.1)))
+        misfit[k] = np.mean(np.abs(v_vis - ratio * g)) / v_scale
+    i = int(np.argmin(misfit))
+    half = int(round(0.5 / cfg.lag_step_s))
+    side = min(misfit[max(i - half, 0)], misfit[min(i + half, len(misfit) - 1)])
+    sharp = float(side / max(misfit[i], 1e-9))
+    best = float(shifts[i])
+    out.update(sharpness=round(sharp, 3), best_s=round(best, 2))
+    if runs < cfg.min_lag_runs:
+        return {**out, "why": f"pairs from {runs} runs only (need {cfg.min_lag_runs})"}
+    if sharp < cfg.min_lag_sharpness:
+        return {**out, "why": "not observable: the speed changes too little over the measured pairs"}
+    if abs(best) >= cfg.max_lag_s - cfg.lag_step_s:
+        return {**out, "why": f"no clear lag within +-{cfg.max_lag_s:g} s"}
+    return {**out, "seconds": round(best, 2), "observable": True, "why": "ok"}
+
+
+def lag_warning(rec: dict | None, config: OdometryConfig = OdometryConfig()) -> str | None:
+    """The one-line warning of a ``quality.gps_lag`` record with a lag of at least ``warn_lag_s``, else None."""
+    if not rec or not rec.get("observable") or rec.get("seconds") is None or abs(rec["seconds"]) < config.warn_lag_s:
+        return None
+    d, applied = rec["seconds"], float(rec.get("applied_s") or 0.0)
+    done = f" beyond the --gps-lag {applied:g} given" if applied else ""
+    return (f"the GPS {'lags' if d > 0 else 'leads'} the video by about {abs(d):.1f} s{done} (the speed of "
+            f"{rec['pairs']} frame pairs against the camera's): every pose is off by that time along the track; "
+            f"rerun with --gps-lag {round(applied + d, 2):g} --force")
+
+
+def quality_warnings(quality: dict | None) -> list[str]:
+    """The warnings of a calibration's ``quality`` block (scale, then lag), one line each."""
+    q = quality or {}
+    return [w for w in (scale_warning(q.get("gps_to_visual_speed")), lag_warning(q.get("gps_lag"))) if w]
+
+
 def scale_check(sampler, trajectory, n_frames: int, K, cam_from_ego, size, hood_rows: int, have=(),
-                config: OdometryConfig = OdometryConfig(), quiet: bool = True) -> dict:
+                config: OdometryConfig = OdometryConfig(), quiet: bool = True) -> tuple[dict, dict]:
     """Read the runs (:func:`read_runs`), measure the pairs at the camera height of
-    ``cam_from_ego`` and compare with the trajectory's speed (:func:`speed_ratio`); adds
-    ``frames_decoded`` and ``seconds``."""
+    ``cam_from_ego`` and compare with the trajectory: its speed (:func:`speed_ratio`, with
+    ``frames_decoded`` and ``seconds``) and its timing (:func:`gps_lag`)."""
     t0 = time.perf_counter()
     frames, decoded = read_runs(sampler, trajectory, n_frames, config, have)
     fps = float(trajectory.fps)
     odo = GroundOdometry(K, cam_from_ego, size, hood_rows, config)
     motions = measure_pairs(frames, frame_pairs(frames, trajectory.speed, fps, config), odo, quiet)
     rec = speed_ratio(motions, trajectory.speed, fps, config)
-    return {**rec, "frames_decoded": int(decoded), "seconds": round(time.perf_counter() - t0, 4)}
+    lag = gps_lag(motions, trajectory.speed, fps, config)
+    return {**rec, "frames_decoded": int(decoded), "seconds": round(time.perf_counter() - t0, 4)}, lag
 
 
 def scale_summary(rec: dict | None) -> str:

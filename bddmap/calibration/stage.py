@@ -326,10 +326,11 @@ def _check_scale(cal: Calibration, sampler, read: _Candidates, trajectory, cfg: 
         return replace(cal, quality={"gps_to_visual_speed": {**head, "pairs": 0, "median": None, "agrees": None, "why": why}})
     hood_rows = 0 if cal.hood_v is None else cal.height_px - int(cal.hood_v)
     T = camera_from_ego(cal.yaw, cal.pitch, cal.roll, h_ref)
-    rec = scale_check(sampler, trajectory, read.n_frames, cal.K, T, (cal.width, cal.height_px), hood_rows,
-                      have=read.frames, config=sc, quiet=quiet)
+    rec, lag = scale_check(sampler, trajectory, read.n_frames, cal.K, T, (cal.width, cal.height_px), hood_rows,
+                           have=read.frames, config=sc, quiet=quiet)
     rec = {**head, **rec}
-    cal = replace(cal, quality={"gps_to_visual_speed": rec})
+    lag["applied_s"] = float((getattr(trajectory, "report", None) or {}).get("gps_lag_s") or 0.0)  # --gps-lag
+    cal = replace(cal, quality={"gps_to_visual_speed": rec, "gps_lag": lag})
     if cfg.strict and rec["agrees"] is False:
         raise RejectedClip(
             f"GPS speed {rec['gps_speed_mps']:.1f} m/s is {rec['median']:.2f} x the road speed the camera sees "

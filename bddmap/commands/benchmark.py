@@ -63,7 +63,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "overwrite,maxpool without --checkpoint)")
     p.add_argument("--noise", type=_noise, default=(0.0, 0.1, 0.5), metavar="LEVELS",
                    help="pose-noise sigmas (degrees on yaw, metres on x, y), comma-separated (default 0,0.1,0.5)")
-    p.add_argument("--checkpoint", type=Path, metavar="CKPT", help="NeMO checkpoint (method nemo)")
+    p.add_argument("--checkpoint", type=Path, metavar="CKPT",
+                   help="NeMO checkpoint (method nemo); without it, --frontend and --predictions, the weights "
+                        "bddmap ships (bddmap/weights/MODEL_CARD.md) are used for both")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--frontend", type=Path, metavar="CKPT",
                      help="frontend checkpoint: predict every scene's frames (cached in OUT/predictions/)")
@@ -91,7 +93,23 @@ def _usage_error(msg: str) -> int:
     return usage_error("benchmark", "DATASET [options]", msg)
 
 
+def _shipped_defaults(args) -> bool:
+    """Without --frontend, --predictions and --checkpoint: the shipped weights (bddmap.weights), when this
+    copy of bddmap has them; says so in one line.  Returns whether they are used."""
+    if args.frontend is not None or args.predictions is not None or args.checkpoint is not None:
+        return False
+    from ..weights import shipped
+
+    s = shipped()
+    if s is None:
+        return False
+    args.frontend, args.checkpoint = s.frontend, s.fusion
+    print(f"bddmap benchmark: no --frontend, --predictions or --checkpoint: using {s.describe()}", file=sys.stderr)
+    return True
+
+
 def run(args) -> int:
+    _shipped_defaults(args)
     methods = args.methods
     if methods is None:
         methods = METHODS if args.checkpoint is not None else ("overwrite", "maxpool")

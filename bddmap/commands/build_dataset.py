@@ -9,7 +9,7 @@ from pathlib import Path
 from ..core.validate import fraction, positive_int
 from ..dataset.build import build_dataset
 from ..pipeline import PipelineConfig
-from .common import add_force, add_min_duration, add_quiet, trajectory_config
+from .common import add_force, add_trajectory_options, add_quiet, trajectory_config
 
 HELP = "run the pipeline over many clips (process pool or Ray, resumable) with a rejection report, splits and statistics"
 
@@ -36,7 +36,7 @@ def add_arguments(p) -> None:
                         "its scenes keep their split and this is the share of the new scenes (0: all to train)")
     p.add_argument("--resplit", action="store_true",
                    help="split every scene anew instead of keeping an existing splits.json")
-    add_min_duration(p)
+    add_trajectory_options(p)
     add_force(p)
     add_quiet(p)
 

@@ -6,10 +6,10 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from ..calibration.odometry import scale_summary, scale_warning
+from ..calibration.odometry import quality_warnings, scale_summary
 from ..core.validate import positive_float
 from ..pipeline import PipelineConfig, process_clip
-from .common import add_camera_options, add_force, add_min_duration, add_quiet, camera_config, map_resolution, trajectory_config
+from .common import add_camera_options, add_force, add_trajectory_options, add_quiet, camera_config, map_resolution, trajectory_config
 
 HELP = "trajectory -> calibration -> IPM ground-plane pixel map (+ source-frame raster) -> pre-annotations"
 
@@ -24,7 +24,7 @@ def add_arguments(p) -> None:
     p.add_argument("--lanes", type=Path, metavar="FILE", help="lane lines per frame from another detector (data_spec/lanes.md)")
     p.add_argument("--refine", action="store_true",
                    help="refine the poses by registering frames against each other (bddmap/pixelmap/refine.py, data_spec/refine.md; off by default)")
-    add_min_duration(p)
+    add_trajectory_options(p)
     add_force(p)
     add_quiet(p)
 
@@ -39,9 +39,9 @@ def run(args) -> int:
         print(f"{args.video}: rejected ({res.reason}): {res.message} [recorded in {res.clip.path('clip')}]", file=sys.stderr)
         return 1
     m = res.pixelmap
-    scale = res.clip.load_calibration().quality.get("gps_to_visual_speed")
-    warning = scale_warning(scale)
-    if warning:
+    quality = res.clip.load_calibration().quality
+    scale = quality.get("gps_to_visual_speed")
+    for warning in quality_warnings(quality):
         print(f"{args.video}: warning: {warning}", file=sys.stderr)
     done = ", ".join(f"{k} {v}" for k, v in res.stages.items())
     print(

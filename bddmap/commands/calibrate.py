@@ -5,12 +5,12 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ..calibration.odometry import scale_summary, scale_warning
+from ..calibration.odometry import quality_warnings, scale_summary
 from ..calibration.stage import run_stage
 from ..core.errors import RejectedClip
 from ..ingest.stage import ingest
 from ..trajectory.stage import run_stage as run_trajectory
-from .common import add_camera_options, add_force, add_min_duration, add_quiet, camera_config, trajectory_config
+from .common import add_camera_options, add_force, add_trajectory_options, add_quiet, camera_config, trajectory_config
 
 HELP = "estimate the camera of a clip (K, mount yaw/pitch, height) from its ego-lane lines on straight road"
 
@@ -20,7 +20,7 @@ def add_arguments(p) -> None:
     p.add_argument("--info", type=Path, help="its info JSON (default: found beside the video or in an info/ folder)")
     p.add_argument("--out", type=Path, metavar="DIR", help="clip folder (default: as for `bddmap trajectory`)")
     add_camera_options(p)
-    add_min_duration(p)
+    add_trajectory_options(p)
     p.add_argument("--lanes", type=Path, metavar="FILE",
                    help="lane lines per frame from another detector (data_spec/lanes.md) instead of the built-in one")
     add_force(p)
@@ -38,8 +38,7 @@ def run(args) -> int:
         return 1
     c = res.calibration
     scale = c.quality.get("gps_to_visual_speed")
-    warning = scale_warning(scale)
-    if warning:
+    for warning in quality_warnings(c.quality):
         print(f"{args.video}: warning: {warning}", file=sys.stderr)
     state = "up to date" if res.skipped else "calibration written"
     print(

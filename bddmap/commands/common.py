@@ -47,16 +47,20 @@ def add_device(p: argparse.ArgumentParser, what: str) -> None:
                    help=f"where the networks run: auto (default): CUDA when torch sees a GPU, else the CPU; cpu; cuda ({what})")
 
 
-def add_min_duration(p: argparse.ArgumentParser) -> None:
-    """``--min-duration S``: the shortest clip the trajectory stage accepts (a rejection ``too_short``)."""
+def add_trajectory_options(p: argparse.ArgumentParser) -> None:
+    """The trajectory stage's options: ``--min-duration S``, the shortest clip it accepts (a rejection
+    ``too_short``), and ``--gps-lag S``, the receiver's lag behind the video."""
     d = TrajectoryConfig().min_duration_s
     p.add_argument("--min-duration", type=bounded_float(1.0, 3600.0, "s"), default=d, metavar="S",
                    help=f"reject a clip shorter than this (default {d:g} s; BDD100K clips last 20-40 s)")
+    p.add_argument("--gps-lag", type=bounded_float(-10.0, 10.0, "s"), default=0.0, metavar="S",
+                   help="the GPS receiver's lag behind the video: a fix stamped t describes t - S (default 0; the "
+                        "calibration estimates it from the camera's motion and warns when it is 0.5 s or more)")
 
 
 def trajectory_config(args, base=None) -> TrajectoryConfig:
-    """The ``TrajectoryConfig`` of ``add_min_duration``'s argument (on top of ``base``)."""
-    return replace(base or TrajectoryConfig(), min_duration_s=args.min_duration)
+    """The ``TrajectoryConfig`` of ``add_trajectory_options``' arguments (on top of ``base``)."""
+    return replace(base or TrajectoryConfig(), min_duration_s=args.min_duration, gps_lag_s=args.gps_lag)
 
 
 def camera_config(args, base=None):

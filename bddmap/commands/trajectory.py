@@ -8,7 +8,7 @@ from pathlib import Path
 from ..core.errors import RejectedClip
 from ..ingest.stage import ingest
 from ..trajectory.stage import run_stage
-from .common import add_force, add_min_duration, add_quiet, trajectory_config
+from .common import add_force, add_trajectory_options, add_quiet, trajectory_config
 
 HELP = "ingest a clip (video + info JSON) and compute one smoothed GPS pose per frame"
 
@@ -22,7 +22,7 @@ def add_arguments(p) -> None:
         metavar="DIR",
         help="clip folder (default: ../clips/<id>/ for a video in a videos/ folder, else <video folder>/<id>/)",
     )
-    add_min_duration(p)
+    add_trajectory_options(p)
     add_force(p)
     add_quiet(p)
 

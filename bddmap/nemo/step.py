@@ -54,13 +54,16 @@ def _read(map_, world_xy: torch.Tensor) -> torch.Tensor:
     return map_.read(world_xy)
 
 
-def fuse_step(fuser, map_, bev: torch.Tensor, mask: torch.Tensor | None, poses, bev_grid: BevGrid) -> StepResult:
+def fuse_step(fuser, map_, bev: torch.Tensor, mask: torch.Tensor | None, poses, bev_grid: BevGrid,
+              prepared: torch.Tensor | None = None) -> StepResult:
     """One fusion step (module docstring) of ``fuser`` (a ``FuserBase``) on a map (``TiledMap``: B = 1, or
     ``ClipPlane``).
 
     Args:
         bev: (B, K, Hb, Wb) frame features in ``bev_grid``; mask: (B, Hb, Wb) bool or None.
         poses: (B, 3) world_from_ego (x, y, yaw).
+        prepared: ``fuser.prepare(bev, mask)`` when the caller already has it (it depends on the frame
+            alone, not on the pose or the map: the benchmark fuses each frame at several poses).
     """
     B, K, Hb, Wb = bev.shape
     if (Hb, Wb) != (bev_grid.rows, bev_grid.cols):
@@ -70,7 +73,7 @@ def fuse_step(fuser, map_, bev: torch.Tensor, mask: torch.Tensor | None, poses, 
     mask = mask.bool()
     S, r = fuser.state_channels, map_.resolution
     wfb = world_from_bev(poses, bev_grid).reshape(B, 3, 3)
-    cur = fuser.prepare(bev, mask)
+    cur = fuser.prepare(bev, mask) if prepared is None else prepared
     if fuser.frame == "world":
         win = map_.window(wfb, (Hb, Wb), fuser.halo)
         h, w = win.hw

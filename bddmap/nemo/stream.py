@@ -72,8 +72,17 @@ class StreamFuser:
             self._reference.reset()
 
     @torch.no_grad()
-    def step(self, bev, pose, mask=None) -> int:
-        """Fuse one frame; returns the number of map cells written."""
+    def prepare(self, bev, mask=None) -> torch.Tensor:
+        """The fuser's per-frame processing of ``bev`` (K, Hb, Wb) (NeMO: LSA), for :meth:`step`'s
+        ``prepared``: it depends on the frame alone, so a frame fused at several poses needs it once."""
+        x = _tensor(bev, torch.float32)[None]
+        m = torch.ones(x.shape[0], *x.shape[2:], dtype=torch.bool) if mask is None else _tensor(mask).bool()[None]
+        return self.fuser.prepare(x, m)
+
+    @torch.no_grad()
+    def step(self, bev, pose, mask=None, prepared=None) -> int:
+        """Fuse one frame; returns the number of map cells written.  ``prepared``: :meth:`prepare` of this
+        frame, when the caller keeps it."""
         x = _tensor(bev, torch.float32)[None]
         m = None if mask is None else _tensor(mask).bool()[None]
         p = _pose(pose)[None]
@@ -81,7 +90,7 @@ class StreamFuser:
             q, self.registration = self.register.refine(self._reference.read, x[0], None if m is None else m[0],
                                                         p[0].numpy(), self.bev_grid)
             p = torch.from_numpy(q)[None]
-        res = fuse_step(self.fuser, self.map, x, m, p, self.bev_grid)
+        res = fuse_step(self.fuser, self.map, x, m, p, self.bev_grid, prepared)
         if self._reference is not None:
             self._reference.step(x[0], p[0], None if m is None else m[0])
         self.frames += 1

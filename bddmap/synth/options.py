@@ -46,10 +46,12 @@ def synth_config(args: argparse.Namespace, seed: int, scenario: str, **fields) -
                        **fields)
 
 
-def cached_clip(cache: Path, seed: int, scenario: str, args: argparse.Namespace) -> dict:
-    """One synthetic clip of ``args.size`` and ``args.duration`` under ``cache`` (generated once, then
-    reused): its ``video``, ``info``, ``camera``, ``poses``, ``synth`` paths and ``clip_id``."""
-    d = Path(cache) / f"s{seed}-{scenario}-{args.size[0]}x{args.size[1]}-{args.duration:g}s"
+def cached_clip(cache: Path, seed: int, scenario: str, args: argparse.Namespace, **fields) -> dict:
+    """One synthetic clip of ``args.size`` and ``args.duration`` (other ``SynthConfig`` fields: ``fields``)
+    under ``cache`` (generated once, then reused): its ``video``, ``info``, ``camera``, ``poses``,
+    ``synth`` paths and ``clip_id``."""
+    extra = "".join(f"-{k}{v:g}" if isinstance(v, float) else f"-{k}{v}" for k, v in sorted(fields.items()))
+    d = Path(cache) / f"s{seed}-{scenario}-{args.size[0]}x{args.size[1]}-{args.duration:g}s{extra}"
     done = d / "done.json"
     if done.is_file():
         rec = json.loads(done.read_text())
@@ -57,7 +59,7 @@ def cached_clip(cache: Path, seed: int, scenario: str, args: argparse.Namespace)
             return rec
     if d.exists():
         shutil.rmtree(d)
-    r = generate(d, synth_config(args, seed, scenario), overwrite=True)
+    r = generate(d, synth_config(args, seed, scenario, **fields), overwrite=True)
     rec = {"video": str(r.video), "info": str(r.info), "camera": str(r.camera), "poses": str(r.poses),
            "synth": str(r.synth), "clip_id": r.clip_id}
     done.write_text(json.dumps(rec))

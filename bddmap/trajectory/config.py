@@ -23,6 +23,7 @@ class TrajectoryConfig:
     speed_mismatch_mps: float = 3.0  # [speed_mismatch] allowed median |reported - position-derived speed| ...
     speed_mismatch_rel: float = 0.3  # ... plus this fraction of the median reported speed
     min_distance_m: float = 10.0  # [stationary] smoothed path length over the video below this: nothing to map
+    gps_lag_s: float = 0.0  # the receiver's lag: a fix stamped t describes t - gps_lag_s (calibration.json quality.gps_lag estimates it)
     # ---- smoother
     default_accuracy_m: float = 10.0  # accuracy assumed for a fix that reports none
     sigma_per_accuracy: float = 1.0  # position sigma (m) per metre of reported accuracy (iOS: a ~68 % radius, quantised)

@@ -118,7 +118,7 @@ def compute_trajectory(
     cfg = config
     t0 = info.reference_ms() if start_ms is None else float(start_ms)
     duration = frame_count / fps if fps > 0 else 0.0
-    report: dict = {"duration_s": round(duration, 3), "fix_source": info.fix_source}
+    report: dict = {"duration_s": round(duration, 3), "fix_source": info.fix_source, "gps_lag_s": cfg.gps_lag_s}
     if frame_count < 2 or duration < cfg.min_duration_s:
         raise _reject("too_short", f"the video lasts {duration:.1f} s, less than {cfg.min_duration_s:g} s", report)
 
@@ -174,7 +174,7 @@ def _fixes_during_video(fx: CleanFixes, t0: float, t_last: float, cfg: Trajector
                         report: dict) -> tuple[CleanFixes, np.ndarray]:
     """The fixes within ``fix_margin_s`` of the video and their times (s after the first
     frame); ``too_few_fixes`` when fewer than ``min_fixes``."""
-    t_fix_all = (fx.t_ms - t0) / 1000.0
+    t_fix_all = (fx.t_ms - t0) / 1000.0 - cfg.gps_lag_s  # a lagging receiver stamps late: its fixes belong earlier
     win = (t_fix_all >= -cfg.fix_margin_s) & (t_fix_all <= t_last + cfg.fix_margin_s)
     fw = fx.take(win)
     n_used = len(fw)
@@ -194,16 +194,22 @@ def _check_gaps(tf: np.ndarray, t_last: float, cfg: TrajectoryConfig, report: di
     lead, trail = max(float(tf[0]), 0.0), max(float(t_last - tf[-1]), 0.0)
     max_gap = float(gaps.max()) if gaps.size else 0.0
     report.update(max_gap_s=_r(max_gap), lead_gap_s=_r(lead), trail_gap_s=_r(trail))
-    worst = max(max_gap, lead, trail)
-    if worst > cfg.max_gap_s:
-        if worst == max_gap:
-            k = int(np.argmax(gaps))
-            where = f"between {tf[k]:.1f} s and {tf[k + 1]:.1f} s"
-        elif worst == lead:
-            where = "before the first fix"
-        else:
-            where = "after the last fix"
-        raise _reject("gps_gap", f"no GPS fix for {worst:.1f} s {where} (at most {cfg.max_gap_s:g} s allowed)", report)
+    # a lag the user gave moves every fix: the end it moves away from has that much less GPS by design
+    # (the smoother carries the last motion on), so that end may lack fixes for that much longer
+    lead_ok = cfg.max_gap_s + max(-cfg.gps_lag_s, 0.0)
+    trail_ok = cfg.max_gap_s + max(cfg.gps_lag_s, 0.0)
+    if max_gap > cfg.max_gap_s:
+        k = int(np.argmax(gaps))
+        worst, where, allowed = max_gap, f"between {tf[k]:.1f} s and {tf[k + 1]:.1f} s", cfg.max_gap_s
+    elif lead > lead_ok:
+        worst, where, allowed = lead, "before the first fix", lead_ok
+        if trail <= cfg.max_gap_s and cfg.gps_lag_s == 0:  # fixes that start late but reach the end
+            where += f" (if the GPS runs late, --gps-lag {lead:.1f} shifts its fixes that much earlier)"
+    elif trail > trail_ok:
+        worst, where, allowed = trail, "after the last fix", trail_ok
+    else:
+        return
+    raise _reject("gps_gap", f"no GPS fix for {worst:.1f} s {where} (at most {allowed:g} s allowed)", report)
 
 
 # ---------------------------------------------------------------- the smoothed track
