@@ -48,10 +48,10 @@ bench_lines() {  # make_synth_dataset's output into the log; here its sub-steps 
         esac
     done
 }
-echo "[4/4] a small benchmark dataset (3 clips, 2 of them scored) and the benchmark with the shipped weights" \
+echo "[4/4] a small benchmark dataset (4 clips, 3 of them scored) and the benchmark with the shipped weights" \
      "(a few minutes; full log $out/bench.log)"
 : >"$out/bench.log"
-PYTHONUNBUFFERED=1 .venv/bin/python scripts/make_synth_dataset.py --out "$out/bench" --train 1 --val 2 --duration 12 \
+PYTHONUNBUFFERED=1 .venv/bin/python scripts/make_synth_dataset.py --out "$out/bench" --train 1 --val 3 --duration 15 \
     --size 640x360 --seed "${DEMO_BENCH_SEED:-2000}" --shipped --progress | bench_lines \
     || { tail -n 20 "$out/bench.log"; exit 1; }
 bench="$out/bench/dataset/benchmark"
@@ -82,8 +82,8 @@ base = max((k for k in ("Overwrite", "Maxpool") if k in a), key=lambda k: a[k], 
 if "NeMO" in a and base:
     d = a["NeMO"] - a[base]
     how = "about the same as" if abs(d) < 0.5 else f"{abs(d):.1f} points {'above' if d > 0 else 'below'}"
-    print(f"    In words: on these {n} new synthetic scene{'s' if n != 1 else ''}, NeMO's fused map scores {how} the "
-          f"better hand-made fusion ({base}).")
+    scenes = "this new synthetic scene" if n == 1 else f"these {n} new synthetic scenes"
+    print(f"    In words: on {scenes}, NeMO's fused map scores {how} the better hand-made fusion ({base}).")
     try:
         card = json.load(open("bddmap/weights/card.json"))["benchmark"]
         ref = card["scene_all"]["0"]
