@@ -50,7 +50,7 @@ from bddmap.core.io import atomic_path
 
 from labelme.widgets.label_list_widget import format_shape_label
 
-from .documents import DOUBTFUL, DRAW_MODES, labelme_config, shape_confidence
+from .documents import DOUBTFUL, DRAW_MODES, labelme_config, record_confidence
 from .frames import FrameLocator
 from .mapview import image_from_widget, world_from_view_point
 from .session import ReviewSession, SaveResult, open_review, save_review
@@ -152,7 +152,7 @@ class ReviewWindow(MainWindow):
     @staticmethod
     def confidence_of(shape) -> float:
         """The bddmap confidence of a LabelMe ``Shape`` (1 for one drawn here)."""
-        return shape_confidence({"bddmap": (shape.other_data or {}).get("bddmap")})
+        return record_confidence((shape.other_data or {}).get("bddmap"))
 
     def add_label(self, shape) -> None:
         super().add_label(shape)

@@ -29,6 +29,7 @@ __all__ = [
     "labelme_config",
     "labelme_document",
     "same_elements",
+    "record_confidence",
     "shape_confidence",
 ]
 
@@ -146,8 +147,12 @@ def labelme_document(ann: Annotation, view: MapView, image: Path, label_dir: Pat
 
 def shape_confidence(shape: dict) -> float:
     """A LabelMe shape's bddmap confidence (1 for a shape drawn in LabelMe)."""
-    b = shape.get("bddmap") if isinstance(shape, dict) else None
+    return record_confidence(shape.get("bddmap") if isinstance(shape, dict) else None)
+
+
+def record_confidence(record) -> float:
+    """The confidence in a shape's ``bddmap`` record (LabelMe keeps it in ``Shape.other_data``); 1 without one."""
     try:
-        return float(b["confidence"]) if isinstance(b, dict) else 1.0
+        return float(record["confidence"]) if isinstance(record, dict) else 1.0
     except (KeyError, TypeError, ValueError):
         return 1.0

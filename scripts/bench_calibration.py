@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -47,7 +46,7 @@ from bddmap.synth import SCENARIOS  # noqa: E402
 from bddmap.synth.options import add_synth_options, cached_clip  # noqa: E402
 from bddmap.trajectory.stage import run_stage as run_trajectory  # noqa: E402
 from bddmap.core.video import VideoReader  # noqa: E402
-from benchlib import print_load  # noqa: E402  (scripts/benchlib.py)
+from benchlib import clip_cache, print_load  # noqa: E402  (scripts/benchlib.py)
 
 TARGETS = {"median_deg": 0.3, "p90_deg": 0.6, "height_pct": 5.0, "time_ratio": 0.20}
 
@@ -168,23 +167,14 @@ def main(argv=None) -> int:
     if args.dataset is not None:
         return dataset_errors(args.dataset, args.truth or args.dataset.resolve().parent / "source" / "truth")
 
-    tmp = None
-    cache = args.cache
-    if cache is None:
-        tmp = tempfile.TemporaryDirectory(prefix="bench_calibration_")
-        cache = Path(tmp.name)
-    cache.mkdir(parents=True, exist_ok=True)
     rows = []
     t_all = time.perf_counter()
-    try:
+    with clip_cache(args.cache, "bench_calibration_") as cache:
         for k in range(args.clips):
             row = bench_clip(cache, k, args)
             rows.append(row)
             # the table's header comes with the first clip that got as far as its calibration
             print_row(row, header=(k == 0 and "t_cal" in row))
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
     summary = summarise(rows)
     summary["wall_s"] = round(time.perf_counter() - t_all, 1)
     print_summary(summary)

@@ -34,7 +34,6 @@ import argparse
 import json
 import math
 import sys
-import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -53,7 +52,7 @@ from bddmap.synth import SCENARIOS  # noqa: E402
 from bddmap.synth.options import add_synth_options, cached_clip  # noqa: E402
 from bddmap.trajectory.config import TrajectoryConfig  # noqa: E402
 from bddmap.trajectory.stage import run_stage as run_trajectory  # noqa: E402
-from benchlib import print_load  # noqa: E402  (scripts/benchlib.py)
+from benchlib import clip_cache, print_load  # noqa: E402  (scripts/benchlib.py)
 
 TARGETS = {"forward_pct": 2.0, "yaw_deg_per_frame": 0.05}
 
@@ -279,16 +278,10 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     print_load("bench_odometry")
     cfg = OdometryConfig()
-    tmp = None
-    cache = args.cache
-    if cache is None:
-        tmp = tempfile.TemporaryDirectory(prefix="bench_odometry_")
-        cache = Path(tmp.name)
-    cache.mkdir(parents=True, exist_ok=True)
     rows = []
     print(HEADER)
     print("-" * len(HEADER))
-    try:
+    with clip_cache(args.cache, "bench_odometry_") as cache:
         for k in range(args.clips):
             rows.append(bench_clip(cache, k, args, cfg))
             print_row(rows[-1])
@@ -297,9 +290,6 @@ def main(argv=None) -> int:
         lags = [float(x) for x in args.lags.split(",") if x.strip()]
         lag_rows = [lag_clip(cache, k, lag, args, cfg) for lag in lags for k in range(args.clips)]
         lag_summary = print_lags(lag_rows) if lag_rows else None
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "summary": s, "lags": lag_rows, "lag_summary": lag_summary,
                                          "size": list(args.size), "duration": args.duration, "config": cfg.to_json()},

@@ -1,4 +1,5 @@
-"""What every ``scripts/bench_*.py`` prints beside its figures: the machine's load average.
+"""What the ``scripts/bench_*.py`` share: the machine's load average beside their figures, and
+the folder of their generated clips.
 
 Wall-clock figures and their ratios mean little when other processes share the cores;
 ``print_load()`` prints the 1, 5 and 15 minute load averages and the core count now and,
@@ -8,7 +9,10 @@ when the script exits, again.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import os
+import tempfile
+from pathlib import Path
 
 
 def load_text() -> str:
@@ -20,3 +24,15 @@ def print_load(name: str) -> None:
     """Print the load average now and at exit, prefixed with ``name``."""
     print(f"{name}: at start, {load_text()}", flush=True)
     atexit.register(lambda: print(f"{name}: at end, {load_text()}", flush=True))
+
+
+@contextlib.contextmanager
+def clip_cache(folder: Path | None, prefix: str):
+    """The folder that keeps a bench's generated clips: ``folder`` (``--cache``, kept and reused),
+    else a temporary folder removed on the way out."""
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+        yield folder
+        return
+    with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
+        yield Path(tmp)

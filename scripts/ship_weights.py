@@ -26,6 +26,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bddmap import __version__  # noqa: E402
+from bddmap.benchmark.config import REG  # noqa: E402
 from bddmap.nemo.checkpoint import save_checkpoint  # noqa: E402
 from bddmap.nemo.frontend import load_frontend, n_parameters, save_frontend  # noqa: E402
 from bddmap.nemo.train import load_fusion  # noqa: E402
@@ -48,12 +49,19 @@ def _sha(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _scene_table(results: dict) -> dict:
-    """{noise level: {method: scene-level All mIoU}} of the benchmark, without and with registration."""
-    out = {}
-    for lv, row in results["results"]["scene"].items():
-        out[lv] = {m: round(v["all"], 1) for m, v in row.items() if isinstance(v, dict) and v.get("all") is not None}
-    return out
+def _scene_table(results: dict) -> tuple[list[str], dict]:
+    """(column labels, {noise level: {label: scene-level All mIoU}}) of the benchmark: each method,
+    then each method + reg that was run."""
+    methods = [m for m in ("overwrite", "maxpool", "nemo") if m in results["config"]["methods"]]
+    scene = results["results"]["scene"]
+    keys = [(m, _NAMES[m]) for m in methods]
+    keys += [(m + REG, f"{_NAMES[m]} + reg") for m in methods if any(m + REG in row for row in scene.values())]
+
+    def cell(row, k):
+        v = row.get(k)
+        return round(v["all"], 1) if isinstance(v, dict) and v.get("all") is not None else None
+
+    return [label for _, label in keys], {lv: {label: cell(row, k) for k, label in keys} for lv, row in scene.items()}
 
 
 def data_facts(dataset: Path) -> dict:
@@ -170,8 +178,7 @@ def main() -> int:
     save_checkpoint(a.out / "fusion.pt", fusion, _clean(umeta))
     load_frontend(a.out / "frontend.pt")  # read back, verified
     load_fusion(a.out / "fusion.pt")
-    methods = [m for m in ("overwrite", "maxpool", "nemo") if m in results["config"]["methods"]]
-    scene = _scene_table(results)
+    columns, scene_all = _scene_table(results)
     facts = {
         "format": "bddmap.weights/1",
         "date": _dt.date.today().isoformat(),
@@ -181,14 +188,9 @@ def main() -> int:
         "data": data_facts(a.dataset),
         "frontend": {"config": front.cfg.to_dict(), "meta": _clean(fmeta), "parameters": n_parameters(front)},
         "fusion": {"config": fusion.cfg.to_dict(), "meta": _clean(umeta), "parameters": n_parameters(fusion)},
-        "benchmark": {"scenes": len(results["config"]["scene_ids"]), "methods": [_NAMES[m] for m in methods],
-                      "scene_all": {lv: {_NAMES[m]: row.get(m) for m in methods} | {f"{_NAMES[m]} + reg": row.get(f"{m}+reg")
-                                                                                     for m in methods if f"{m}+reg" in row}
-                                    for lv, row in scene.items()}},
+        "benchmark": {"scenes": len(results["config"]["scene_ids"]), "methods": columns, "scene_all": scene_all},
         "sha256": {n: _sha(a.out / n) for n in ("frontend.pt", "fusion.pt")},
     }
-    facts["benchmark"]["methods"] += [f"{m} + reg" for m in facts["benchmark"]["methods"]
-                                      if any(f"{m} + reg" in r for r in facts["benchmark"]["scene_all"].values())]
     (a.out / "card.json").write_text(json.dumps(facts, indent=1) + "\n")
     (a.out / "MODEL_CARD.md").write_text(card_markdown(facts))
     s = shipped(a.out)

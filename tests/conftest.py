@@ -184,6 +184,11 @@ def make_synth_clip(tmp_path_factory, **config):
     return _SYNTH_CLIPS[key]
 
 
+#: the frontend config (``FrontendConfig(**TINY_FRONTEND)``) of the training tests: a coarse grid
+#: (30 m at 0.625 m) so that the fusion trains in seconds
+TINY_FRONTEND = dict(preset="tiny", rows=48, cols=48, resolution=0.625, supersample=4)
+
+
 @pytest.fixture(scope="session")
 def synth_clip(tmp_path_factory):
     """Factory fixture: ``synth_clip(**config) -> SynthResult`` (cached, see ``make_synth_clip``)."""

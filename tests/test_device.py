@@ -20,15 +20,14 @@ from bddmap.nemo.frontend import FrontendConfig, load_frontend
 from bddmap.nemo.predictions import read_predictions
 from bddmap.nemo.train import load_fusion, train_frontend, train_fusion
 
-from conftest import copy_dataset
+from conftest import TINY_FRONTEND, copy_dataset
 from test_benchmark import make_dataset
 
 torch.set_num_threads(1)
 CUDA = torch.cuda.is_available()
 needs_cuda = pytest.mark.skipif(not CUDA, reason="no CUDA device (torch.cuda.is_available() is False)")
 no_cuda = pytest.mark.skipif(CUDA, reason="here no flag means CUDA, not the CPU")
-#: the coarse grid of tests/test_nemo_train.py: the fusion runs in seconds
-TINY = FrontendConfig(preset="tiny", rows=48, cols=48, resolution=0.625, supersample=4)
+TINY = FrontendConfig(**TINY_FRONTEND)  # conftest: the training tests' coarse grid
 
 
 @pytest.fixture(scope="module")

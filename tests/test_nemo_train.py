@@ -12,11 +12,10 @@ from bddmap.nemo.frontend import FrontendConfig, IpmFrontend, frontend_preset, l
 from bddmap.nemo.predictions import predict_dataset
 from bddmap.nemo.train import load_fusion, train_frontend, train_fusion
 
-from conftest import copy_dataset
+from conftest import TINY_FRONTEND, copy_dataset
 
 torch.set_num_threads(1)  # the machine is shared: one thread avoids OpenMP spin-waits under load
-#: a coarse grid (30 m at 0.625 m) so that the fusion runs in seconds
-TINY = FrontendConfig(preset="tiny", rows=48, cols=48, resolution=0.625, supersample=4)
+TINY = FrontendConfig(**TINY_FRONTEND)  # conftest: the training tests' coarse grid
 
 
 @pytest.fixture(scope="module")

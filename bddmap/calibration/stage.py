@@ -329,7 +329,7 @@ def _check_scale(cal: Calibration, sampler, read: _Candidates, trajectory, cfg: 
     rec, lag = scale_check(sampler, trajectory, read.n_frames, cal.K, T, (cal.width, cal.height_px), hood_rows,
                            have=read.frames, config=sc, quiet=quiet)
     rec = {**head, **rec}
-    lag["applied_s"] = float((getattr(trajectory, "report", None) or {}).get("gps_lag_s") or 0.0)  # --gps-lag
+    lag["applied_s"] = float(trajectory.report.get("gps_lag_s", 0.0))  # the --gps-lag the trajectory was built with
     cal = replace(cal, quality={"gps_to_visual_speed": rec, "gps_lag": lag})
     if cfg.strict and rec["agrees"] is False:
         raise RejectedClip(
