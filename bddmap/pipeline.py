@@ -1,4 +1,5 @@
-"""One clip through the whole pipeline: ingest -> trajectory -> calibration -> pixelmap -> elements.
+"""One clip through the whole pipeline: ingest -> trajectory -> calibration -> pixelmap -> elements
+(without GPS: ingest -> calibration -> trajectory from the camera -> pixelmap -> elements).
 
 Used by ``bddmap build-pixelmap`` (one clip) and ``bddmap build-dataset`` (many).
 Each stage skips itself when its output is up to date; ``force`` redoes them.
@@ -29,6 +30,7 @@ class PipelineConfig:
     calibration: CalibrationConfig = CalibrationConfig()
     pixelmap: PixelmapConfig = PixelmapConfig()
     lanes_path: Path | None = None  # per-frame lane lines from another detector (data_spec/lanes.md)
+    no_gps: bool = False  # the video alone: no info JSON read, the trajectory from the camera
 
 
 @dataclass
@@ -44,18 +46,24 @@ class ClipResult:
 
 def process_clip(video, info=None, clip_dir=None, config: PipelineConfig = PipelineConfig(),
                  force: bool = False, quiet: bool = True) -> ClipResult:
-    """Run every stage on one clip; returns its status (InputError propagates)."""
+    """Run every stage on one clip; returns its status (InputError propagates).  ``config.no_gps``:
+    the video alone (the calibration first, then the trajectory from the camera)."""
     t0 = time.perf_counter()
-    ing = ingest(video, info=info, clip_dir=clip_dir, force=force, quiet=quiet)
+    no_gps = config.no_gps
+    ing = ingest(video, info=info, clip_dir=clip_dir, force=force, quiet=quiet, no_gps=no_gps)
     clip = ing.clip
     clip.remove_stale_temps()  # what a killed earlier run may have left (never a final file)
     res = ClipResult(clip, "accepted")
     res.stages["ingest"] = "skipped" if ing.skipped else "done"
     try:
-        r = trajectory.run_stage(clip, config.trajectory, force=force)
-        res.stages["trajectory"] = "skipped" if r.skipped else "done"
-        r = calibration.run_stage(clip, config.calibration, lanes_path=config.lanes_path, force=force, quiet=quiet)
-        res.stages["calibration"] = "skipped" if r.skipped else "done"
+        order = ("calibration", "trajectory") if no_gps else ("trajectory", "calibration")
+        for name in order:
+            if name == "trajectory":
+                r = trajectory.run_stage(clip, config.trajectory, force=force, quiet=quiet)
+            else:
+                r = calibration.run_stage(clip, config.calibration, lanes_path=config.lanes_path, force=force,
+                                          quiet=quiet)
+            res.stages[name] = "skipped" if r.skipped else "done"
         # when the pixel map is rebuilt, the elements stage takes its frames from the same
         # decoding pass (the video is decoded once for both)
         shared = None

@@ -23,6 +23,7 @@ calibration <= 20 % of decode time.
 
     .venv/bin/python scripts/bench_calibration.py --clips 12 --size 640x360 --duration 20
     .venv/bin/python scripts/bench_calibration.py --dataset runs/synth/dataset   # a built dataset's clips
+    .venv/bin/python scripts/bench_calibration.py --focal-truth 560,700,900 --clips 8 --seed 100   # --focal auto
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from bddmap.synth import SCENARIOS  # noqa: E402
 from bddmap.synth.options import add_synth_options, cached_clip  # noqa: E402
 from bddmap.trajectory.stage import run_stage as run_trajectory  # noqa: E402
 from bddmap.core.video import VideoReader  # noqa: E402
-from benchlib import clip_cache, print_load  # noqa: E402  (scripts/benchlib.py)
+from benchlib import add_cache_and_json, clip_cache, print_load  # noqa: E402  (scripts/benchlib.py)
 
 TARGETS = {"median_deg": 0.3, "p90_deg": 0.6, "height_pct": 5.0, "time_ratio": 0.20}
 
@@ -76,13 +77,70 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     add_synth_options(ap, size="640x360", duration=20.0, seed=0, clips=12)
     ap.add_argument("--repeat", type=int, default=3, help="timing runs per clip; the best counts (default 3)")
-    ap.add_argument("--cache", type=Path, help="folder that keeps the generated clips between runs (default: a temp folder)")
-    ap.add_argument("--json", type=Path, help="also write the results here")
+    add_cache_and_json(ap)
     ap.add_argument("--dataset", type=Path, metavar="DIR",
                     help="instead: the calibrations a built dataset holds (DIR/clips/<id>/calibration.json) against the "
                          "synthetic truth of its clips (--truth; default DIR/../source/truth, as scripts/make_synth_dataset.py lays out)")
     ap.add_argument("--truth", type=Path, metavar="DIR", help="with --dataset: folder of <clip id>/camera.json")
+    ap.add_argument("--focal-truth", metavar="PX,PX,..",
+                    help="instead: render every clip with these focal lengths (px at 1280 width; synth focal_px) and "
+                         "report --focal auto's estimate, with the lane-width prior and with the true --height")
     return ap.parse_args(argv)
+
+
+def focal_clip(cache: Path, k: int, focal_1280: float, args) -> dict:
+    """Clip ``k`` rendered at ``focal_1280`` (px at 1280 width), calibrated with ``--focal auto``: with the
+    lane-width prior, and with the true camera height (what the focal estimate can be at best)."""
+    seed, scenario = args.seed + k, SCENARIOS[k % len(SCENARIOS)]
+    W = args.size[0]
+    rec = cached_clip(cache, seed, scenario, args, focal_px=focal_1280 * W / 1280.0)
+    clip = ClipDir(Path(rec["video"]).parents[1] / "clips" / rec["clip_id"])
+    ing = ingest(rec["video"], info=rec["info"], clip_dir=clip.root)
+    cam = json.loads(Path(rec["camera"]).read_text())
+    row = {"seed": seed, "scenario": scenario, "focal_true": focal_1280, "lane_width_true":
+           true_lane_width(json.loads(Path(rec["synth"]).read_text()))}
+    try:
+        traj = run_trajectory(ing.clip).trajectory
+    except RejectedClip as r:
+        return {**row, "status": f"trajectory rejected ({r.reason})"}
+    m = ing.manifest
+    for name, cfg in (("prior", CalibrationConfig(focal_auto=True)),
+                      ("height", CalibrationConfig(focal_auto=True, height=float(cam["camera_height"])))):
+        try:
+            cal = calibrate(rec["video"], (m["width"], m["height"]), traj, cfg, frame_count=m["frame_count"], fps=m["fps"])
+        except RejectedClip as r:
+            row[name] = {"status": f"rejected ({r.reason})"}
+            continue
+        fa = cal.method.get("focal_auto") or {}
+        row[name] = {"status": "ok" if fa.get("estimated") else fa.get("why"), "focal_1280": round(cal.focal * 1280.0 / W, 1),
+                     "err_pct": round(100.0 * (cal.focal / cam["focal"] - 1.0), 2), "rounds": len(fa.get("rounds", []))}
+    return row
+
+
+def focal_bench(cache: Path, args) -> dict:
+    """``--focal-truth``: per clip and focal length the estimates; the summary (returned)."""
+    truths = [float(x) for x in args.focal_truth.split(",") if x.strip()]
+    print(f"{'seed':>4} {'scenario':<12} {'f true':>6} {'lane m':>6} | {'prior: f':>8} {'err%':>6} | {'height: f':>9} {'err%':>6}")
+    rows = []
+    for f in truths:
+        for k in range(args.clips):
+            r = focal_clip(cache, k, f, args)
+            rows.append(r)
+            cells = []
+            for name in ("prior", "height"):
+                b = r.get(name) or {"status": r.get("status")}
+                cells.append(f"{b['focal_1280']:>8.1f} {b['err_pct']:>+6.1f}" if b.get("status") == "ok" else f"{b['status']!s:>15}")
+            print(f"{r['seed']:>4} {r['scenario']:<12} {f:>6.0f} {r['lane_width_true']:>6.2f} | {cells[0]} | {cells[1]}", flush=True)
+    out = {"focal_truth": truths, "rows": rows}
+    for name in ("prior", "height"):
+        errs = [abs(r[name]["err_pct"]) for r in rows if (r.get(name) or {}).get("status") == "ok"]
+        out[name] = {"estimated": len(errs), "of": len(rows),
+                     "median_abs_err_pct": round(float(np.median(errs)), 2) if errs else None,
+                     "within_5pct": sum(e <= 5.0 for e in errs)}
+        print(f"--focal auto, {'lane-width prior' if name == 'prior' else 'true --height'}: estimated on "
+              f"{len(errs)} of {len(rows)} clip runs, |error| median {out[name]['median_abs_err_pct']} %, within 5 % on "
+              f"{out[name]['within_5pct']} (target: 5 % median)")
+    return out
 
 
 def time_calibration(video: str, kw: dict, repeat: int, warm_up: bool):
@@ -167,6 +225,12 @@ def main(argv=None) -> int:
     if args.dataset is not None:
         return dataset_errors(args.dataset, args.truth or args.dataset.resolve().parent / "source" / "truth")
 
+    if args.focal_truth:
+        with clip_cache(args.cache, "bench_calibration_") as cache:
+            res = focal_bench(cache, args)
+        if args.json:
+            args.json.write_text(json.dumps(res, indent=1))
+        return 0
     rows = []
     t_all = time.perf_counter()
     with clip_cache(args.cache, "bench_calibration_") as cache:

@@ -52,7 +52,7 @@ from bddmap.synth import SCENARIOS  # noqa: E402
 from bddmap.synth.options import add_synth_options, cached_clip  # noqa: E402
 from bddmap.trajectory.config import TrajectoryConfig  # noqa: E402
 from bddmap.trajectory.stage import run_stage as run_trajectory  # noqa: E402
-from benchlib import clip_cache, print_load  # noqa: E402  (scripts/benchlib.py)
+from benchlib import add_cache_and_json, clip_cache, print_load  # noqa: E402  (scripts/benchlib.py)
 
 TARGETS = {"forward_pct": 2.0, "yaw_deg_per_frame": 0.05}
 
@@ -269,8 +269,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--lags", default="", metavar="S,S,..",
                     help="also render every clip with these GPS lags (synth --gps-lag) and report the lag the scale "
                          "check's pairs give (gps_lag); e.g. 0,1.5,3")
-    ap.add_argument("--cache", type=Path, help="folder that keeps the generated clips between runs (default: a temp folder)")
-    ap.add_argument("--json", type=Path, metavar="OUT", help="also write the results here")
+    add_cache_and_json(ap)
     return ap.parse_args(argv)
 
 

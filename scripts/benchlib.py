@@ -36,3 +36,9 @@ def clip_cache(folder: Path | None, prefix: str):
         return
     with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
         yield Path(tmp)
+
+
+def add_cache_and_json(ap) -> None:
+    """``--cache DIR`` (the generated clips, kept between runs) and ``--json OUT`` of a synthetic-clip bench."""
+    ap.add_argument("--cache", type=Path, help="folder that keeps the generated clips between runs (default: a temp folder)")
+    ap.add_argument("--json", type=Path, metavar="OUT", help="also write the results here")

@@ -78,6 +78,9 @@ def check_origin(preds: BevPredictions, ann: Annotation, ann_path: Path, pred_pa
     except (KeyError, TypeError, ValueError):
         return
     o = ann.geo_origin
+    if o is None:
+        raise InputError(f"geo_origin of the predictions is set, but {ann_path.name} has none (mapped without GPS): "
+                         "poses and ground truth would not line up", pred_path)
     if abs(lat - o.latitude) > 1e-7 or abs(lon - o.longitude) > 1e-7:
         raise InputError(f"geo_origin of the predictions ({lat}, {lon}) differs from the annotation's "
                          f"({o.latitude}, {o.longitude}) in {ann_path.name}: poses and ground truth would not "

@@ -19,6 +19,9 @@ __all__ = ["CalibrationConfig"]
 @dataclass(frozen=True)
 class CalibrationConfig:
     focal: float | None = None  # focal length (px); None: 700 * width / 1280
+    focal_auto: bool = False  # --focal auto: the focal length from the lane's width and the GPS speed (stage step 10)
+    focal_range: tuple = (400.0, 1400.0)  # ... within this range (px at 1280 width)
+    focal_rounds: int = 3  # ... re-estimated at most this often (it moves the pitch a little)
     lane_width: float = 3.6  # lane-width prior (m) that fixes the camera height
     height: float | None = None  # camera height (m) given by the user (then lane_width is not used)
     motion: MotionHeightConfig = field(default_factory=MotionHeightConfig)  # camera height from motion (step 7)
@@ -59,6 +62,8 @@ class CalibrationConfig:
     def check(self) -> "CalibrationConfig":
         if self.focal is not None and not self.focal > 0:
             raise InputError(f"focal length must be positive, got {self.focal}")
+        if self.focal_auto and self.focal is not None:
+            raise InputError("--focal is a number or auto, not both")
         if not self.lane_width > 0:
             raise InputError(f"lane width must be positive, got {self.lane_width}")
         if self.height is not None and not self.height > 0:

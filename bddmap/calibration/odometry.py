@@ -34,8 +34,16 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
+from ..core.geometry import parabola_peak_offset
 from ..core.progress import progress
-from ..pixelmap.registration import BevCamera, RefineConfig, feather, phase_correlate, register_pair
+from ..pixelmap.registration import (
+    BevCamera,
+    RefineConfig,
+    ego_from_bev,
+    feather,
+    phase_correlate,
+    register_pair,
+)
 
 __all__ = ["OdometryConfig", "PairMotion", "GroundOdometry", "frame_pairs", "gps_lag", "lag_warning", "measure_pairs", "quality_warnings",
            "read_runs", "run_starts", "scale_check", "scale_summary", "scale_warning", "speed_ratio"]
@@ -107,6 +115,7 @@ class GroundOdometry:
         self._patches: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._weight = None
         self.background: np.ndarray | None = None  # what does not move in the BEV (set by measure_pairs)
+        self.static_weight: np.ndarray | None = None  # 0 where that is strong (a line the car follows), else 1
 
     def patch(self, index: int, frame: np.ndarray):
         """The BEV patch of frame ``index`` (band-passed grey, valid), computed once."""
@@ -119,16 +128,62 @@ class GroundOdometry:
         """Drop the patches of frames before ``before``."""
         self._patches = {i: p for i, p in self._patches.items() if i >= before}
 
-    def measure(self, a: int, frame_a: np.ndarray, b: int, frame_b: np.ndarray) -> PairMotion | None:
-        """The motion from frame ``a`` to the later frame ``b`` (see the module docstring), or None."""
+    def measure(self, a: int, frame_a: np.ndarray, b: int, frame_b: np.ndarray, yaws=(0.0,)) -> PairMotion | None:
+        """The motion from frame ``a`` to the later frame ``b`` (see the module docstring), or None.
+
+        ``yaws``: the rotations (deg, b's heading in a) tried for the coarse match, each on
+        ``b``'s patch turned back by it (the coarse match finds translations only: a turn
+        of half a degree already blurs its peak); the match with the highest
+        peak-to-sidelobe ratio is refined.  The calibration's scale check tries 0 only;
+        the visual trajectory (:mod:`bddmap.trajectory.visual`) the turn rate so far and
+        its neighbours."""
         pa, pb = self.patch(a, frame_a), self.patch(b, frame_b)
+        if self.background is not None:
+            pa, pb = (pa[0] - self.background, pa[1]), (pb[0] - self.background, pb[1])
+        if self.static_weight is not None:
+            pa, pb = (pa[0] * self.static_weight, pa[1]), (pb[0] * self.static_weight, pb[1])
+        tried = [(float(y), self._coarse(pa, pb, float(y))) for y in yaws]
+        ok = [(y, c) for y, c in tried if c is not None]
+        if not ok:
+            return None
+        y_best, best = max(ok, key=lambda t: t[1][1])
+        k = [y for y, _ in tried].index(y_best)
+        if 0 < k < len(tried) - 1 and tried[k - 1][1] is not None and tried[k + 1][1] is not None:
+            # evenly spaced turns: the peak of the parabola through the best ratio and its neighbours
+            step = tried[k + 1][0] - y_best
+            if step > 0 and abs(y_best - tried[k - 1][0] - step) < 1e-9:
+                off = parabola_peak_offset(tried[k - 1][1][1], best[1], tried[k + 1][1][1])
+                refined = self._coarse(pa, pb, y_best + off * step) if abs(off) > 0.05 else None
+                best = refined if refined is not None else best
+        P = best[0]
+        m1 = register_pair(b, a, pb, pa, P, np.zeros(3), self.fine)
+        if m1 is None:
+            return None
+        # b's patch, carried by P, matches a's after the rigid map W(x) = R(th)(x - c) + c + s (metric, a's
+        # ego frame): b's true pose T = W^-1 P, i.e. T(0) = R(-th)(P(0) - c - s) + c, heading P's - th
+        th = float(m1.yaw) if m1.yaw is not None else 0.0
+        c, s = m1.centre_world, m1.shift_world
+        ct, st = math.cos(th), math.sin(th)
+        d = P[:2] - c - s
+        t = np.array([ct * d[0] + st * d[1], -st * d[0] + ct * d[1]]) + c
+        return PairMotion(a=a, b=b, forward=float(t[0]), lateral=float(t[1]), yaw=math.degrees(P[2] - th),
+                          psr=float(m1.psr), rotation=m1.yaw is not None)
+
+    def _coarse(self, pa, pb, yaw_deg: float):
+        """The coarse pose (x, y, yaw rad) of b in a with b's heading ``yaw_deg``, and its
+        peak-to-sidelobe ratio; None without a clear peak inside the search window."""
         cfg = self.cfg
         r = 2.0 * cfg.resolution  # the coarse match on 2x downsampled patches (4x cheaper)
         if self._weight is None:
             self._weight = cv2.pyrDown(feather(self.cam.valid, 0.5 / cfg.resolution))
-        if self.background is not None:
-            pa, pb = (pa[0] - self.background, pa[1]), (pb[0] - self.background, pb[1])
-        m0 = phase_correlate(cv2.pyrDown(pa[0]), cv2.pyrDown(pb[0]), cfg.max_shift_m / r, self._weight,
+        img_b = pb[0]
+        th = math.radians(yaw_deg)
+        if th:  # b's patch as seen with a's heading (turned by th about b's ego origin)
+            E = ego_from_bev(self.coarse)
+            c, s = math.cos(th), math.sin(th)
+            M = np.linalg.inv(E) @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ E
+            img_b = cv2.warpAffine(img_b, M[:2], (img_b.shape[1], img_b.shape[0]), flags=cv2.INTER_LINEAR)
+        m0 = phase_correlate(cv2.pyrDown(pa[0]), cv2.pyrDown(img_b), cfg.max_shift_m / r, self._weight,
                              min_shift=cfg.min_shift_m / r)
         if m0 is None or m0.psr < cfg.min_psr:
             return None
@@ -136,20 +191,7 @@ class GroundOdometry:
         if norm < cfg.min_shift_m / r + 1.0 or np.abs(m0.shift).max() > lim:  # on the edge of the search: no peak
             return None
         # pb(p) ~ pa(p - shift): the road came shift (cells, x forward / y left) nearer
-        P = np.array([-m0.shift[0] * r, -m0.shift[1] * r, 0.0])  # b's pose in a from the translation alone
-        zero = np.zeros(3)
-        m1 = register_pair(b, a, pb, pa, P, zero, self.fine)
-        if m1 is None:
-            return None
-        # b's patch, carried by P, matches a's after the rigid map W(x) = R(th)(x - c) + c + s (metric, a's
-        # ego frame): b's true pose T = W^-1 P, i.e. T(0) = R(-th)(P(0) - c - s) + c, heading -th
-        th = float(m1.yaw) if m1.yaw is not None else 0.0
-        c, s = m1.centre_world, m1.shift_world
-        ct, st = math.cos(th), math.sin(th)
-        d = P[:2] - c - s
-        t = np.array([ct * d[0] + st * d[1], -st * d[0] + ct * d[1]]) + c
-        return PairMotion(a=a, b=b, forward=float(t[0]), lateral=float(t[1]), yaw=-math.degrees(th), psr=float(m1.psr),
-                          rotation=m1.yaw is not None)
+        return np.array([-m0.shift[0] * r, -m0.shift[1] * r, th]), float(m0.psr)
 
 
 def frame_pairs(indices, speed, fps: float, config: OdometryConfig = OdometryConfig()) -> list[tuple[int, int]]:

@@ -4,8 +4,8 @@ Method (paper appendix A.2, "BDD-Map Annotation Pipeline"; the decisions are
 recorded here, the output in ``data_spec/schemas/calibration.schema.json``):
 
 1. **Intrinsics**: f = 700 px at 1280 px width, scaled with the width (``--focal``
-   overrides), principal point at the image centre, no distortion
-   (``geometry.image_from_camera``).
+   overrides; ``--focal auto``: step 10), principal point at the image centre, no
+   distortion (``geometry.image_from_camera``).
 2. **Key-frame candidates** (cheap on purpose: the stage may cost at most a fifth of
    one decode of the clip).  Frames where the trajectory says the car moves
    (speed >= ``min_speed_mps``) on a straight path (net heading change over
@@ -69,6 +69,13 @@ recorded here, the output in ``data_spec/schemas/calibration.schema.json``):
    than ``max_ratio_error`` (10 %): the commands warn; with ``strict`` the clip
    is rejected (``scale_disagreement``).  Not with a lanes file (nothing is
    decoded) nor without a trajectory.
+10. **Focal length** (``--focal auto``, ``_auto_focal``): at a focal length f0 off the
+   true f the ground runs f / f0 x too slow in the BEV while the lane's width (the
+   lateral scale, fixed by the lane-width prior or ``--height``) does not change,
+   so the scale check's ratio r gives f = f0 r; repeated from there until r is
+   within 1 %, within 400-1400 px at 1280 width, then calibrated at that f.  Its
+   error is the lane-width prior's (or the height's) plus the scale check's: on
+   synthetic clips about that of the prior's height.  In ``method.focal_auto``.
 
 Residuals reported per key frame under the combined calibration: the BEV angle
 between the two lines (``parallel_deg``) and the angle of their axis of symmetry
@@ -147,6 +154,46 @@ def calibrate(
     ``RejectedClip`` with a reason of ``REASONS``.
     """
     cfg = config.check()
+    args = (video, image_size, trajectory)
+    rest = (lanes, rotation, frame_count, fps, quiet)
+    if not cfg.focal_auto:
+        return _calibrate(*args, cfg, *rest)
+    return _auto_focal(args, rest, cfg)
+
+
+def _auto_focal(args, rest, cfg: CalibrationConfig) -> Calibration:
+    """Step 10 (``--focal auto``): the lane's width fixes the lateral scale (the lane-width prior's
+    height, or ``--height``), the GPS the longitudinal one; a focal length f0 off the true f makes
+    the road run f / f0 x too slow in the camera, so the scale check's GPS / visual speed ratio r
+    gives f = f0 r.  Repeated from there (the pitch moves a little with f) until r is within 1 %,
+    at most ``focal_rounds`` times; f stays within ``focal_range`` (px at 1280 width)."""
+    probe_cfg = replace(cfg, focal_auto=False, strict=False, motion=replace(cfg.motion, enabled=False))
+    W = int(args[1][0]) if args[1] is not None else int(probe(args[0]).width)
+    lo, hi = (v * W / 1280.0 for v in cfg.focal_range)
+    f = default_focal(W)
+    rounds = []
+    for _ in range(max(1, cfg.focal_rounds)):
+        cal = _calibrate(*args, replace(probe_cfg, focal=f), *rest)
+        r = (cal.quality.get("gps_to_visual_speed") or {}).get("median")
+        rounds.append({"focal_px": round(f, 2), "ratio": r})
+        if r is None:
+            break
+        f_next = float(np.clip(f * r, lo, hi))
+        if abs(r - 1.0) < 0.01 or f_next == f:
+            break
+        f = f_next
+    ok = rounds[-1]["ratio"] is not None
+    rec = {"rounds": rounds, "range_px": [round(lo, 1), round(hi, 1)], "estimated": ok,
+           "clamped": ok and (f <= lo or f >= hi),
+           "why": "ok" if ok else "no scale check verdict: the default focal length is kept"}
+    final = _calibrate(*args, replace(cfg, focal_auto=False, focal=f if ok else None), *rest)
+    method = {**final.method, "focal_source": "auto" if ok else "default_700_at_1280", "focal_auto": rec}
+    return replace(final, method=method)
+
+
+def _calibrate(video, image_size, trajectory, cfg: CalibrationConfig, lanes, rotation: int, frame_count, fps,
+               quiet: bool) -> Calibration:
+    """One calibration at ``cfg.focal`` (``calibrate`` without step 10; the same arguments)."""
     t0 = time.perf_counter()
     if image_size is None or fps is None or frame_count is None:
         meta = probe(video)
@@ -322,7 +369,7 @@ def _check_scale(cal: Calibration, sampler, read: _Candidates, trajectory, cfg: 
         h_ref, source = cfg.lane_width * cal.camera_height / float(cal.residuals["lane_width_m"]), "lane_width"
     head = {"height": round(h_ref, 4), "height_source": source}
     if not sc.enabled or sampler is None or trajectory is None or not math.isfinite(h_ref):
-        why = "off" if not sc.enabled else "no trajectory" if trajectory is None else "no frames decoded (lanes file)"
+        why = "off" if not sc.enabled else "no GPS trajectory to compare with" if trajectory is None else "no frames decoded (lanes file)"
         return replace(cal, quality={"gps_to_visual_speed": {**head, "pairs": 0, "median": None, "agrees": None, "why": why}})
     hood_rows = 0 if cal.hood_v is None else cal.height_px - int(cal.hood_v)
     T = camera_from_ego(cal.yaw, cal.pitch, cal.roll, h_ref)
@@ -354,7 +401,8 @@ def run_stage(clip, config: CalibrationConfig = CalibrationConfig(), lanes_path=
     manifest = clip.load_manifest()
     video, _ = clip.source_paths(manifest)
     stage_cfg = {"calibration": config.check().to_json(), "lanes_file": str(lanes_path) if lanes_path else None}
-    inputs = {"video": video, "trajectory": clip.path("trajectory")}
+    gps = manifest.get("info") is not None  # without GPS the trajectory comes after, from the camera
+    inputs = {"video": video, "trajectory": clip.path("trajectory")} if gps else {"video": video}
     if lanes_path is not None:
         inputs["lanes"] = Path(lanes_path)
 
@@ -362,7 +410,7 @@ def run_stage(clip, config: CalibrationConfig = CalibrationConfig(), lanes_path=
         size = (int(manifest["width"]), int(manifest["height"]))
         lanes = load_lanes(lanes_path, size) if lanes_path is not None else None
         return calibrate(
-            video, size, clip.load_trajectory(), config, lanes=lanes, rotation=int(manifest.get("rotation", 0)),
+            video, size, clip.load_trajectory() if gps else None, config, lanes=lanes, rotation=int(manifest.get("rotation", 0)),
             frame_count=int(manifest["frame_count"]), fps=float(manifest["fps"]), quiet=quiet,
         )
 

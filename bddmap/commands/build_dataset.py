@@ -9,14 +9,15 @@ from pathlib import Path
 from ..core.validate import fraction, positive_int
 from ..dataset.build import build_dataset
 from ..pipeline import PipelineConfig
-from .common import add_force, add_trajectory_options, add_quiet, trajectory_config
+from .common import add_force, add_no_gps, add_quiet, add_trajectory_options, trajectory_config, usage_error
 
 HELP = "run the pipeline over many clips (process pool or Ray, resumable) with a rejection report, splits and statistics"
 
 
 def add_arguments(p) -> None:
     p.add_argument("videos", type=Path, metavar="VIDEOS_DIR", help="folder of videos (<id>.mov, searched recursively)")
-    p.add_argument("infos", type=Path, metavar="INFO_DIR", help="folder of info JSON files (<id>.json)")
+    p.add_argument("infos", type=Path, metavar="INFO_DIR", nargs="?",
+                   help="folder of info JSON files (<id>.json); not with --no-gps")
     p.add_argument("--out", type=Path, required=True, metavar="DATASET", help="the dataset folder (created or resumed)")
     p.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, metavar="N",
                    help="worker processes (default: the cores); with --executor ray, the CPUs of the local Ray "
@@ -37,6 +38,7 @@ def add_arguments(p) -> None:
     p.add_argument("--resplit", action="store_true",
                    help="split every scene anew instead of keeping an existing splits.json")
     add_trajectory_options(p)
+    add_no_gps(p)
     add_force(p)
     add_quiet(p)
 
@@ -50,7 +52,10 @@ def run(args) -> int:
     elif args.ray_address:
         print("bddmap build-dataset: error: --ray-address needs --executor ray", file=sys.stderr)
         return 2
-    config = PipelineConfig(trajectory=trajectory_config(args))
+    if (args.infos is None) != args.no_gps:
+        return usage_error("build-dataset", "VIDEOS_DIR INFO_DIR --out DATASET (or VIDEOS_DIR --no-gps --out DATASET)",
+                           "INFO_DIR and --no-gps exclude each other" if args.no_gps else "INFO_DIR is required (or --no-gps)")
+    config = PipelineConfig(trajectory=trajectory_config(args), no_gps=args.no_gps)
     res = build_dataset(args.videos, args.infos, args.out, workers=args.workers, limit=args.limit, force=args.force,
                         quiet=args.quiet, attributes=args.attributes, val_fraction=args.val_fraction, resplit=args.resplit,
                         executor=executor, config=config)

@@ -9,7 +9,9 @@ from pathlib import Path
 from ..calibration.odometry import quality_warnings, scale_summary
 from ..core.validate import positive_float
 from ..pipeline import PipelineConfig, process_clip
-from .common import add_camera_options, add_force, add_trajectory_options, add_quiet, camera_config, map_resolution, trajectory_config
+from ..trajectory.visual import visual_summary
+from .common import (add_camera_options, add_force, add_no_gps, add_quiet, add_trajectory_options, camera_config, map_resolution,
+                     trajectory_config)
 
 HELP = "trajectory -> calibration -> IPM ground-plane pixel map (+ source-frame raster) -> pre-annotations"
 
@@ -25,12 +27,13 @@ def add_arguments(p) -> None:
     p.add_argument("--refine", action="store_true",
                    help="refine the poses by registering frames against each other (bddmap/pixelmap/refine.py, data_spec/refine.md; off by default)")
     add_trajectory_options(p)
+    add_no_gps(p)
     add_force(p)
     add_quiet(p)
 
 
 def run(args) -> int:
-    cfg = PipelineConfig(lanes_path=args.lanes)
+    cfg = PipelineConfig(lanes_path=args.lanes, no_gps=args.no_gps)
     cfg = replace(cfg, pixelmap=replace(cfg.pixelmap, resolution=args.resolution, max_range=args.max_range,
                                                      refine=args.refine),
                   calibration=camera_config(args, cfg.calibration), trajectory=trajectory_config(args))
@@ -44,6 +47,8 @@ def run(args) -> int:
     for warning in quality_warnings(quality):
         print(f"{args.video}: warning: {warning}", file=sys.stderr)
     done = ", ".join(f"{k} {v}" for k, v in res.stages.items())
+    if args.no_gps:
+        print(f"{args.video}: without GPS: {visual_summary(res.clip.load_trajectory().report)}", file=sys.stderr)
     print(
         f"{res.clip.root}: accepted: {m['frames_written']} frames, pixel map {m['width']} x {m['height']} px "
         f"({m['width'] * m['resolution']:.0f} x {m['height'] * m['resolution']:.0f} m at {m['resolution']} m/px), "

@@ -10,7 +10,7 @@ from ..calibration.stage import run_stage
 from ..core.errors import RejectedClip
 from ..ingest.stage import ingest
 from ..trajectory.stage import run_stage as run_trajectory
-from .common import add_camera_options, add_force, add_trajectory_options, add_quiet, camera_config, trajectory_config
+from .common import add_camera_options, add_force, add_no_gps, add_quiet, add_trajectory_options, camera_config, trajectory_config
 
 HELP = "estimate the camera of a clip (K, mount yaw/pitch, height) from its ego-lane lines on straight road"
 
@@ -21,6 +21,7 @@ def add_arguments(p) -> None:
     p.add_argument("--out", type=Path, metavar="DIR", help="clip folder (default: as for `bddmap trajectory`)")
     add_camera_options(p)
     add_trajectory_options(p)
+    add_no_gps(p)
     p.add_argument("--lanes", type=Path, metavar="FILE",
                    help="lane lines per frame from another detector (data_spec/lanes.md) instead of the built-in one")
     add_force(p)
@@ -29,9 +30,10 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     config = camera_config(args)
-    ing = ingest(args.video, info=args.info, clip_dir=args.out, force=args.force, quiet=args.quiet)
+    ing = ingest(args.video, info=args.info, clip_dir=args.out, force=args.force, quiet=args.quiet, no_gps=args.no_gps)
     try:
-        run_trajectory(ing.clip, trajectory_config(args), force=args.force)
+        if not args.no_gps:  # without GPS the calibration comes first (the trajectory needs it)
+            run_trajectory(ing.clip, trajectory_config(args), force=args.force)
         res = run_stage(ing.clip, config, lanes_path=args.lanes, force=args.force, quiet=args.quiet)
     except RejectedClip as r:
         print(f"{args.video}: rejected ({r.reason}): {r.message}", file=sys.stderr)

@@ -28,8 +28,9 @@ def add_camera_options(p: argparse.ArgumentParser) -> None:
     """The calibration's camera options, shared by ``calibrate`` and ``build-pixelmap`` (so that a
     pixel-map run keeps what a ``calibrate`` run was told: the stage compares its config)."""
     c = CalibrationConfig()
-    p.add_argument("--focal", type=bounded_float(50.0, 20000.0, "px"), metavar="PX",
-                   help="focal length in pixels (default 700 x width / 1280)")
+    p.add_argument("--focal", type=_focal, metavar="PX|auto",
+                   help="focal length in pixels (default 700 x width / 1280), or auto: estimated from the ego "
+                        "lane's width (the --lane-width prior, or --height) and the GPS speed (needs the GPS)")
     p.add_argument("--lane-width", type=bounded_float(1.5, 8.0, "m"), default=c.lane_width, metavar="M",
                    help=f"width of the ego lane that fixes the camera height (default {c.lane_width:g} m)")
     p.add_argument("--height", type=bounded_float(c.min_height, c.max_height, "m"), metavar="M",
@@ -39,6 +40,14 @@ def add_camera_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--strict", action="store_true",
                    help=f"reject a clip whose GPS speed and the road speed the camera sees differ by more than "
                         f"{100 * c.scale_check.max_ratio_error:g} %% (scale_disagreement) instead of warning")
+
+
+_focal_px = bounded_float(50.0, 20000.0, "px")
+
+
+def _focal(text: str):
+    """``--focal``: a number of pixels or ``auto``."""
+    return "auto" if text.strip().lower() == "auto" else _focal_px(text)
 
 
 def add_device(p: argparse.ArgumentParser, what: str) -> None:
@@ -58,6 +67,14 @@ def add_trajectory_options(p: argparse.ArgumentParser) -> None:
                         "calibration estimates it from the camera's motion and warns when it is 0.5 s or more)")
 
 
+def add_no_gps(p: argparse.ArgumentParser) -> None:
+    """``--no-gps``: a video without its info JSON (any dashcam)."""
+    p.add_argument("--no-gps", action="store_true",
+                   help="the video alone (no info JSON is read): the trajectory comes from the camera's motion on the "
+                        "road, its scale from the camera height (--height, else the --lane-width prior), and the map "
+                        "has no place on Earth (geo_origin null: no GeoJSON export)")
+
+
 def trajectory_config(args, base=None) -> TrajectoryConfig:
     """The ``TrajectoryConfig`` of ``add_trajectory_options``' arguments (on top of ``base``)."""
     return replace(base or TrajectoryConfig(), min_duration_s=args.min_duration, gps_lag_s=args.gps_lag)
@@ -66,7 +83,8 @@ def trajectory_config(args, base=None) -> TrajectoryConfig:
 def camera_config(args, base=None):
     """The ``CalibrationConfig`` of ``add_camera_options``' arguments (on top of ``base``)."""
     base = base or CalibrationConfig()
-    return replace(base, focal=args.focal, lane_width=args.lane_width, height=args.height,
+    auto = args.focal == "auto"
+    return replace(base, focal=None if auto else args.focal, focal_auto=auto, lane_width=args.lane_width, height=args.height,
                    motion=replace(base.motion, enabled=not args.no_motion_height),
                    strict=bool(getattr(args, "strict", False))).check()
 

@@ -8,7 +8,8 @@ from pathlib import Path
 from ..core.errors import RejectedClip
 from ..ingest.stage import ingest
 from ..trajectory.stage import run_stage
-from .common import add_force, add_trajectory_options, add_quiet, trajectory_config
+from .common import add_force, add_no_gps, add_quiet, add_trajectory_options, trajectory_config
+from ..trajectory.visual import visual_summary
 
 HELP = "ingest a clip (video + info JSON) and compute one smoothed GPS pose per frame"
 
@@ -23,19 +24,23 @@ def add_arguments(p) -> None:
         help="clip folder (default: ../clips/<id>/ for a video in a videos/ folder, else <video folder>/<id>/)",
     )
     add_trajectory_options(p)
+    add_no_gps(p)
     add_force(p)
     add_quiet(p)
 
 
 def run(args) -> int:
-    ing = ingest(args.video, info=args.info, clip_dir=args.out, force=args.force, quiet=args.quiet)
+    ing = ingest(args.video, info=args.info, clip_dir=args.out, force=args.force, quiet=args.quiet, no_gps=args.no_gps)
     try:
-        res = run_stage(ing.clip, trajectory_config(args), force=args.force)
+        res = run_stage(ing.clip, trajectory_config(args), force=args.force, quiet=args.quiet)
     except RejectedClip as r:
         print(f"{args.video}: rejected ({r.reason}): {r.message}", file=sys.stderr)
         return 1
     t, rep = res.trajectory, res.trajectory.report
     state = "up to date" if res.skipped else "trajectory written"
+    if rep.get("source") == "visual_odometry":
+        print(f"{res.clip.path('trajectory')}: {state}: {t.frame_count} frames, {visual_summary(rep)}")
+        return 0
     print(
         f"{res.clip.path('trajectory')}: {state}: {t.frame_count} frames, "
         f"{rep.get('distance_travelled_m', 0):.0f} m travelled, {rep.get('n_used')} GPS fixes "

@@ -21,7 +21,7 @@ import shapely
 from shapely.geometry import LineString, Polygon
 
 from .errors import InputError
-from .geometry import GeoOrigin
+from .geometry import GeoOrigin, origin_from_json, origin_to_json
 from .io import read_json, write_json
 from .schemas import validate
 
@@ -102,7 +102,7 @@ class Annotation:
             "clip_id": self.clip_id,
             "frame": "world",
             "units": "m",
-            "geo_origin": self.geo_origin.to_json(),
+            "geo_origin": origin_to_json(self.geo_origin),
             "classes": list(CLASSES),
             "source": self.source,
             "elements": [e.to_json() for e in self.elements],
@@ -112,7 +112,7 @@ class Annotation:
     def from_json(cls, d: dict) -> "Annotation":
         return cls(
             clip_id=str(d["clip_id"]),
-            geo_origin=GeoOrigin.from_json(d["geo_origin"]),
+            geo_origin=origin_from_json(d["geo_origin"]),
             elements=tuple(Element.from_json(e) for e in d["elements"]),
             source=d.get("source", "elements"),
         )

@@ -38,7 +38,7 @@ import numpy as np
 from .. import __version__
 from .annotation import Annotation, load_annotation
 from .errors import BddmapError, InputError, RejectedClip
-from .geometry import GeoOrigin, PixelmapGrid
+from .geometry import PixelmapGrid, origin_from_json
 from .io import png_size, read_json, write_json
 from .products import Calibration, PixelmapInfo, Trajectory
 from .schemas import remember_valid, validate, validate_file
@@ -263,10 +263,11 @@ class ClipDir:
                              f"({rej.get('reason', 'unknown')}{': ' + msg if msg else ''}); {what} needs an "
                              "accepted clip (fix the input and rerun build-pixelmap)", self.path("clip"))
 
-    def source_paths(self, manifest: dict | None = None) -> tuple[Path, Path]:
-        """(video, info) paths recorded in ``clip.json``, resolved against the clip folder."""
+    def source_paths(self, manifest: dict | None = None) -> tuple[Path, Path | None]:
+        """(video, info) paths recorded in ``clip.json``, resolved against the clip folder (info None:
+        a clip mapped without GPS)."""
         m = manifest if manifest is not None else self.load_manifest()
-        return self.root / m["video"], self.root / m["info"]
+        return self.root / m["video"], (None if m.get("info") is None else self.root / m["info"])
 
     def record_rejection(self, rejection: RejectedClip) -> dict:
         """Mark the clip rejected in ``clip.json`` (stage, reason, message, details); returns
@@ -337,7 +338,7 @@ class ClipDir:
                     f"image is {w}x{h} but {meta_path.name} says $.width x $.height = {grid.width}x{grid.height}",
                     image_path,
                 )
-        return PixelmapInfo(grid, str(meta["clip_id"]), GeoOrigin.from_json(meta["geo_origin"]), meta_path, image_path, meta)
+        return PixelmapInfo(grid, str(meta["clip_id"]), origin_from_json(meta.get("geo_origin")), meta_path, image_path, meta)
 
     def load_elements(self) -> Annotation:
         """``elements.json``: the automatic pre-annotation."""

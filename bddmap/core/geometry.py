@@ -44,6 +44,8 @@ __all__ = [
     "CAMERA_FROM_BODY",
     "BevGrid",
     "GeoOrigin",
+    "origin_from_json",
+    "origin_to_json",
     "PixelmapGrid",
     "camera_from_ego",
     "course_from_yaw",
@@ -337,3 +339,14 @@ class GeoOrigin:
     @classmethod
     def from_json(cls, d: dict) -> "GeoOrigin":
         return cls(float(d["latitude"]), float(d["longitude"]), float(d.get("height", 0.0)))
+
+
+def origin_to_json(origin: GeoOrigin | None) -> dict | None:
+    """``geo_origin`` of a file: null for a clip mapped without GPS (its world frame is the first
+    frame's ego frame, placed nowhere on Earth)."""
+    return None if origin is None else origin.to_json()
+
+
+def origin_from_json(d: dict | None) -> GeoOrigin | None:
+    """The inverse of :func:`origin_to_json`."""
+    return None if d is None else GeoOrigin.from_json(d)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import GeoOrigin, PixelmapGrid, camera_from_ego, image_from_camera, image_from_ego_ground
+from .geometry import GeoOrigin, PixelmapGrid, camera_from_ego, image_from_camera, image_from_ego_ground, origin_from_json, origin_to_json
 
 TRAJECTORY_FORMAT = "bddmap.trajectory"
 CALIBRATION_FORMAT = "bddmap.calibration"
@@ -59,7 +59,7 @@ class Trajectory:
             "version": FORMAT_VERSION,
             "clip_id": clip_id,
             "frame": "world",
-            "geo_origin": self.origin.to_json(),
+            "geo_origin": origin_to_json(self.origin),
             "fps": float(self.fps),
             "frame_count": n,
             "start_ms": float(self.start_ms),
@@ -82,7 +82,7 @@ class Trajectory:
         return cls(
             fps=float(d["fps"]),
             start_ms=float(d["start_ms"]),
-            origin=GeoOrigin.from_json(d["geo_origin"]),
+            origin=origin_from_json(d["geo_origin"]),
             t=np.asarray(f["t"], dtype=float),
             x=np.asarray(f["x"], dtype=float),
             y=np.asarray(f["y"], dtype=float),

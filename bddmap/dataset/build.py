@@ -59,13 +59,14 @@ class Pair:
     info: Path | None
 
 
-def pair_clips(videos_dir, info_dir) -> list[Pair]:
-    """Videos (recursively) paired with ``INFO_DIR/**/<id>.json``, sorted by id."""
-    videos_dir, info_dir = Path(videos_dir), Path(info_dir)
+def pair_clips(videos_dir, info_dir=None) -> list[Pair]:
+    """Videos (recursively) paired with ``INFO_DIR/**/<id>.json``, sorted by id (no ``info_dir``:
+    videos alone, for clips without GPS)."""
+    videos_dir = Path(videos_dir)
     for d, what in ((videos_dir, "videos folder"), (info_dir, "info folder")):
-        if not d.is_dir():
+        if d is not None and not Path(d).is_dir():
             raise InputError(f"{what} not found", d)
-    infos = {p.stem: p for p in sorted(info_dir.rglob("*.json"))}
+    infos = {p.stem: p for p in sorted(Path(info_dir).rglob("*.json"))} if info_dir is not None else {}
     pairs = {}
     for v in sorted(videos_dir.rglob("*")):
         if v.suffix.lower() in VIDEO_EXTS and v.is_file() and not v.name.startswith("."):
@@ -97,10 +98,11 @@ def run_one(pair: Pair, out: Path, config: PipelineConfig, force: bool) -> dict:
            "status": "failed", "reason": None, "message": None}
     clip_dir = DatasetDir(out).clip(pair.clip_id).root
     try:
-        if pair.info is None:
+        if pair.info is None and not config.no_gps:
             row.update(status="rejected", reason="no_info", message="no info JSON with this id in the info folder")
             return row
-        res = process_clip(pair.video, info=pair.info, clip_dir=clip_dir, config=config, force=force, quiet=True)
+        info = None if config.no_gps else pair.info
+        res = process_clip(pair.video, info=info, clip_dir=clip_dir, config=config, force=force, quiet=True)
         row.update(status=res.status, reason=res.reason, message=res.message, stages=res.stages)
         if res.pixelmap:
             row["frames"] = res.pixelmap.get("frames_written")

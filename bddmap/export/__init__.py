@@ -122,7 +122,7 @@ def build(inp: ClipInputs, fmt: str, opts: ExportOptions, progress=None) -> tupl
         validate("annotation", obj, inp.clip.path(inp.ann_name))
         outs = [Output("annotation.json", "json", obj)]
     elif fmt == "geojson":
-        outs = [Output(geojson.OUTPUT, "json", geojson.to_geojson(ann))]
+        outs = [Output(geojson.OUTPUT, "json", geojson.to_geojson(ann, inp.clip.path(inp.ann_name)))]
     elif fmt == "labelme":
         doc = labelme.to_labelme(ann, grid, labelme.IMAGE)
         validate("labelme", doc, labelme.OUTPUT)

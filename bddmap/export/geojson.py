@@ -35,8 +35,13 @@ def _geo(origin: GeoOrigin, xy: np.ndarray) -> list:
     return np.stack([np.atleast_1d(lon), np.atleast_1d(lat), np.atleast_1d(h)], axis=1).tolist()
 
 
-def to_geojson(ann: Annotation) -> dict:
-    """The annotation as a GeoJSON FeatureCollection (see the module docstring)."""
+def to_geojson(ann: Annotation, path=None) -> dict:
+    """The annotation as a GeoJSON FeatureCollection (see the module docstring); an
+    annotation without a geo origin (a clip mapped without GPS) is an ``InputError``
+    naming ``path``: GeoJSON is geography, and none is invented."""
+    if ann.geo_origin is None:
+        raise InputError("no geo_origin: the clip was mapped without GPS (--no-gps), and GeoJSON needs latitudes and "
+                         "longitudes; export bddmap, nuscenes, labelme or masks (local metres) instead", path)
     features = []
     for e in ann.elements:
         g = e.geometry

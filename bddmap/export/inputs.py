@@ -46,6 +46,11 @@ def check_same_clip(ann: Annotation, ann_name: str, pm: PixelmapInfo) -> None:
     if pm.clip_id != ann.clip_id:
         raise InputError(f"$.clip_id: {pm.clip_id!r} but {ann_name} is of clip {ann.clip_id!r}", pm.meta_path)
     a, b = ann.geo_origin, pm.geo_origin
+    if (a is None) != (b is None):  # one mapped with GPS, the other without
+        raise InputError(f"$.geo_origin: {'null' if b is None else 'set'} but {'null' if a is None else 'set'} in "
+                         f"{ann_name}: not the same world frame", pm.meta_path)
+    if a is None:
+        return
     for key in ("latitude", "longitude", "height"):
         if not np.isclose(getattr(a, key), getattr(b, key), rtol=0.0, atol=1e-9):
             raise InputError(
@@ -71,7 +76,7 @@ def load_poses(clip: ClipDir, ann: Annotation | None = None, ann_name: str = "th
     if ann is not None:
         if "clip_id" in d and d["clip_id"] != ann.clip_id:
             raise InputError(f"$.clip_id: {d['clip_id']!r} but {ann_name} is of clip {ann.clip_id!r}", path)
-        if isinstance(d.get("geo_origin"), dict):
+        if isinstance(d.get("geo_origin"), dict) and ann.geo_origin is not None:
             g = d["geo_origin"]
             for key in ("latitude", "longitude"):
                 v = g.get(key)

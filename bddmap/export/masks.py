@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.annotation import Annotation
-from ..core.geometry import BevGrid, PixelmapGrid
+from ..core.geometry import BevGrid, PixelmapGrid, origin_to_json
 from ..core.rasterize import CHANNELS, RasterStyle, bev_masks_batch, pack_masks, scene_grid, scene_masks, scene_visibility
 from .output import Output
 
@@ -62,7 +62,7 @@ def build_masks(
         "version": FORMAT_VERSION,
         "clip_id": ann.clip_id,
         "annotation_source": ann.source,
-        "geo_origin": ann.geo_origin.to_json(),
+        "geo_origin": origin_to_json(ann.geo_origin),
         "channels": list(CHANNELS),
         "packing": "np.packbits(masks.astype(bool), axis=-1); unpack with np.unpackbits(a, axis=-1, count=width)",
         "style": style.to_json(),

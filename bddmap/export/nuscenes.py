@@ -58,6 +58,7 @@ import shapely
 from shapely.geometry import LineString, MultiLineString, Polygon
 
 from ..core.annotation import Annotation, Element
+from ..core.geometry import origin_to_json
 
 __all__ = [
     "LAYERS",
@@ -323,7 +324,7 @@ def _sidecar(ann: Annotation, cfg: NuscenesConfig, doc: dict, road: RoadArea, of
         "map_file": map_file(cfg),
         "annotation_source": ann.source,
         "source_file": source_file,
-        "geo_origin": ann.geo_origin.to_json(),
+        "geo_origin": origin_to_json(ann.geo_origin),
         "units": "m",
         "nuscenes_from_world": _translation(offset).tolist(),
         "world_from_nuscenes": _translation(-offset).tolist(),

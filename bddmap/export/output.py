@@ -21,6 +21,7 @@ import numpy as np
 from ..core.annotation import CLASSES, Annotation
 from ..core.clipdir import check_clip_id
 from ..core.errors import InputError
+from ..core.geometry import origin_to_json
 from ..core.io import atomic_path, write_image, write_json
 
 KINDS = ("json", "npz", "png", "copy")
@@ -125,7 +126,7 @@ def annotation_record(fmt: str, version: int, ann: Annotation) -> dict:
         "format": fmt,
         "version": version,
         "clip_id": ann.clip_id,
-        "geo_origin": ann.geo_origin.to_json(),
+        "geo_origin": origin_to_json(ann.geo_origin),
         "source": ann.source,
         "classes": list(CLASSES),
     }

@@ -207,7 +207,8 @@ def find_info(video_path: str | os.PathLike, explicit: str | os.PathLike | None 
         if p.is_file():
             return p
     looked = ", ".join(str(p) for p in cands[:3])
-    raise InputError(f"no info JSON found for the video (looked for {looked}, ...); pass --info", video_path)
+    raise InputError(f"no info JSON found for the video (looked for {looked}, ...); pass --info, or --no-gps to map "
+                     "the video alone", video_path)
 
 
 def check_info_matches(

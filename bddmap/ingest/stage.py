@@ -119,18 +119,23 @@ def ingest(
     config: IngestConfig = IngestConfig(),
     force: bool = False,
     quiet: bool = True,
+    no_gps: bool = False,
 ) -> StageResult:
     """Ingest ``video`` (and its info JSON, found by ``bddmap.ingest.info.find_info`` unless
-    given) into ``clip_dir`` (default ``default_clip_dir(video)``)."""
+    given) into ``clip_dir`` (default ``default_clip_dir(video)``).  ``no_gps``: no info
+    JSON is read (one beside the video is ignored); ``clip.json``'s ``info`` is null and the
+    trajectory comes from the camera (``bddmap.trajectory.visual``)."""
     video = Path(video)
     if not video.is_file():
         raise InputError("video not found" if not video.exists() else "video expected, found a folder", video)
-    info_path = find_info(video, info)
+    if no_gps and info is not None:
+        raise InputError("--no-gps and --info exclude each other: map with the info JSON, or without GPS", Path(info))
+    info_path = None if no_gps else find_info(video, info)
     check_clip_id(video.stem, video, VIDEO_NAME_HINT)
     clip = ClipDir(Path(clip_dir) if clip_dir is not None else default_clip_dir(video))
     check_clip_folder(clip, video.stem)
-    cfg = asdict(config)
-    inputs = {"video": video, "info": info_path}
+    cfg = {**asdict(config), "gps": not no_gps}
+    inputs = {"video": video, "info": info_path} if info_path is not None else {"video": video}
 
     def is_current() -> bool:
         return (clip.is_up_to_date("clip", STAGE, cfg, inputs)
@@ -147,7 +152,7 @@ def ingest(
     )
 
 
-def _manifest(clip: ClipDir, video: Path, info_path: Path, config: IngestConfig, quiet: bool) -> dict:
+def _manifest(clip: ClipDir, video: Path, info_path: Path | None, config: IngestConfig, quiet: bool) -> dict:
     """``clip.json`` of a video that decodes and an info JSON that belongs to it."""
     meta = probe(video)
     decoded = count_decodable(video, meta.frame_count, quiet=quiet)
@@ -165,22 +170,25 @@ def _manifest(clip: ClipDir, video: Path, info_path: Path, config: IngestConfig,
     warnings = []
     if meta.frame_count and missing:
         warnings.append(f"the container lists {meta.frame_count} frames, {decoded} decode")
-    inf = read_info(info_path)
     duration = decoded / meta.fps
-    check_info_matches(inf, video.stem, duration, config.max_duration_mismatch_s)
-    start_ms = inf.reference_ms()
-    if start_ms is None:
-        raise InputError("info JSON has no startTime and no timestamped sample", info_path)
-
+    bdd_id, start_ms, start_from, end_ms = None, 0.0, None, None
+    if info_path is not None:
+        inf = read_info(info_path)
+        check_info_matches(inf, video.stem, duration, config.max_duration_mismatch_s)
+        start_ms = inf.reference_ms()
+        if start_ms is None:
+            raise InputError("info JSON has no startTime and no timestamped sample", info_path)
+        bdd_id = inf.clip_id if inf.clip_id and BDD_ID.match(inf.clip_id) else None
+        start_from, end_ms = ("startTime" if inf.start_ms is not None else "first_sample"), inf.end_ms
     clip.ensure()
     manifest = {
         "format": FORMAT,
         "version": FORMAT_VERSION,
         "clip_id": video.stem,
-        "bdd_id": inf.clip_id if inf.clip_id and BDD_ID.match(inf.clip_id) else None,
+        "bdd_id": bdd_id,
         "video": _rel(video, clip.root),
         "video_fingerprint": file_fingerprint(video),
-        "info": _rel(info_path, clip.root),
+        "info": None if info_path is None else _rel(info_path, clip.root),
         "codec": meta.codec,
         "fps": meta.fps,
         "frame_count": decoded,
@@ -194,8 +202,8 @@ def _manifest(clip: ClipDir, video: Path, info_path: Path, config: IngestConfig,
         "duration": round(duration, 6),
         "container_duration": round(meta.duration, 6),
         "start_ms": start_ms,
-        "start_from": "startTime" if inf.start_ms is not None else "first_sample",
-        "end_ms": inf.end_ms,
+        "start_from": start_from,
+        "end_ms": end_ms,
         "warnings": warnings,
         "status": "accepted",
         "rejection": None,

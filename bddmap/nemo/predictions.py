@@ -37,7 +37,7 @@ import torch
 
 from ..core.datasetdir import DatasetDir, as_dataset, row_clips, sample_frames, scene_split
 from ..core.errors import InputError
-from ..core.geometry import BevGrid
+from ..core.geometry import BevGrid, origin_to_json
 from ..core.io import atomic_path
 from ..core.progress import progress
 from .data import NemoData, ipm_image
@@ -260,7 +260,7 @@ def predict_scene(frontend, dataset, clip_id: str, sample_hz: float | None = Non
     valid = net.cfg.valid(vis)
     return BevPredictions(clip_id, probs, np.broadcast_to(valid, (len(frames),) + vis.shape).copy(),
                           scene.poses[frames].astype(np.float64), np.asarray(frames, np.int64), spec.grid,
-                          scene.geo_origin.to_json(), net.cfg.name + (", full grid" if net.cfg.full_grid else ""))
+                          origin_to_json(scene.geo_origin), net.cfg.name + (", full grid" if net.cfg.full_grid else ""))
 
 
 def predict_dataset(frontend, dataset, out_dir: str | os.PathLike, split: str = "val", sample_hz: float | None = None,

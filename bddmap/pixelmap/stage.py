@@ -37,6 +37,7 @@ import numpy as np
 from ..calibration.hood import estimate_hood
 from ..core.clipdir import file_fingerprint
 from ..core.errors import InputError
+from ..core.geometry import origin_to_json
 from ..core.progress import progress
 from ..core.stage import ClipStage, StageResult, run_clip_stage
 from ..core.video import VideoReader
@@ -191,7 +192,7 @@ def _save(clip, manifest: dict, config: PixelmapConfig, b: _Built, record: dict)
         "height": grid.height,
         "resolution": grid.resolution,
         "world_from_pixelmap": grid.world_from_pixelmap().tolist(),
-        "geo_origin": b.trajectory.origin.to_json(),
+        "geo_origin": origin_to_json(b.trajectory.origin),
         "frames_written": b.mosaic.frames_written,
         "source_none": SOURCE_NONE,
         "hood_rows": int(b.hood),

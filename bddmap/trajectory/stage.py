@@ -55,14 +55,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.clipdir import ClipDir
-from ..core.errors import RejectedClip
+from ..core.errors import InputError, RejectedClip
 from ..core.geometry import GeoOrigin, wrap_angle, yaw_from_course
 from ..core.products import Trajectory
-from ..core.stage import ClipStage, StageResult, run_clip_stage
+from ..core.stage import ClipStage, StageResult, downstream_files, run_clip_stage
 from ..ingest.info import BddInfo, read_info
 from .config import TrajectoryConfig
 from .fixes import CleanFixes, clean_fixes
 from .smooth import smooth, yaw_from_velocity
+from .visual import ODOMETRY, VisualConfig, visual_trajectory
 
 __all__ = [
     "REASONS",
@@ -371,18 +372,26 @@ def _check_plausible(track: _Track, f: _Figures, cfg: TrajectoryConfig, report: 
 # =========================================================================== the stage
 #: the trajectory stage's files: ``trajectory.json`` carries its record
 TRAJECTORY = ClipStage(STAGE, "trajectory")
+#: ... and without GPS, where it comes after the calibration (a rejection keeps calibration.json)
+VISUAL_TRAJECTORY = ClipStage(STAGE, "trajectory", remove_on_reject=tuple(
+    f for f in downstream_files(STAGE) if f != "calibration"), reject_details=True)
 
 
-def run_stage(clip: ClipDir, config: TrajectoryConfig = TrajectoryConfig(), force: bool = False) -> StageResult:
+def run_stage(clip: ClipDir, config: TrajectoryConfig = TrajectoryConfig(), force: bool = False,
+              quiet: bool = True) -> StageResult:
     """The trajectory stage of an ingested clip folder: writes ``trajectory.json``.
 
     Skips when the file is up to date (same config, frame timing and info file).
     A rejection is recorded in ``clip.json`` (a stale ``trajectory.json`` is
-    removed) and raised as ``RejectedClip``.
+    removed) and raised as ``RejectedClip``.  A clip ingested without GPS
+    (``clip.json`` ``info`` null) takes its trajectory from the camera
+    (``bddmap.trajectory.visual``), after the calibration.
     """
 
     manifest = clip.load_manifest()
-    _, info_path = clip.source_paths(manifest)
+    video, info_path = clip.source_paths(manifest)
+    if info_path is None:
+        return _run_visual(clip, manifest, video, config, force, quiet)
     timing = {"fps": manifest["fps"], "frame_count": manifest["frame_count"], "start_ms": manifest["start_ms"]}
     stage_cfg = {"trajectory": config.to_json(), **timing}
 
@@ -390,13 +399,35 @@ def run_stage(clip: ClipDir, config: TrajectoryConfig = TrajectoryConfig(), forc
         info = read_info(info_path)
         return compute_trajectory(info, manifest["fps"], manifest["frame_count"], config, manifest["start_ms"])
 
+    return run_clip_stage(clip, TRAJECTORY, stage_cfg, {"info": info_path}, compute=compute, save=_saver(clip, manifest),
+                          load=clip.load_trajectory, report=_report, force=force, blame=info_path)
+
+
+def _saver(clip: ClipDir, manifest: dict):
     def save(traj: Trajectory, record: dict) -> Trajectory:
         clip.save_json("trajectory", traj.to_json(manifest["clip_id"]), record, indent=None, schema="trajectory")
         return traj
+    return save
 
-    def report(traj: Trajectory, seconds: float) -> dict:
-        return {"status": "accepted", "seconds": round(seconds, 3), "frames": traj.frame_count,
-                "fixes_used": traj.report.get("n_used")}
 
-    return run_clip_stage(clip, TRAJECTORY, stage_cfg, {"info": info_path}, compute=compute, save=save,
-                          load=clip.load_trajectory, report=report, force=force, blame=info_path)
+def _report(traj: Trajectory, seconds: float) -> dict:
+    return {"status": "accepted", "seconds": round(seconds, 3), "frames": traj.frame_count,
+            "fixes_used": traj.report.get("n_used"), "source": traj.report.get("source", "gps")}
+
+
+def _run_visual(clip: ClipDir, manifest: dict, video, config: TrajectoryConfig, force: bool, quiet: bool) -> StageResult:
+    """The trajectory of a clip without GPS: the camera's motion on the road (needs ``calibration.json``)."""
+    if not clip.exists("calibration"):
+        raise InputError("this clip was ingested without GPS (--no-gps): its trajectory comes from the camera and "
+                         "needs calibration.json first (bddmap calibrate --no-gps, or bddmap build-pixelmap --no-gps)",
+                         clip.path("clip"))
+    stage_cfg = {"trajectory": config.to_json(), "visual": VisualConfig().to_json(), "odometry": ODOMETRY.to_json(),
+                 "fps": manifest["fps"], "frame_count": manifest["frame_count"]}
+
+    def compute() -> Trajectory:
+        return visual_trajectory(video, clip.load_calibration(), float(manifest["fps"]), int(manifest["frame_count"]),
+                                 config, quiet=quiet)
+
+    return run_clip_stage(clip, VISUAL_TRAJECTORY, stage_cfg, {"video": video, "calibration": clip.path("calibration")},
+                          compute=compute, save=_saver(clip, manifest), load=clip.load_trajectory, report=_report,
+                          force=force, blame=video)
