@@ -106,7 +106,7 @@ class FrameLocator:
         except InputError:
             pass
         return cls(pm.grid, source, traj.poses, traj.t, cal.K, cal.camera_from_ego, (cal.width, cal.height_px), fp,
-                   hood_rows=hood, frame_step=cfg.frame_step, start_ms=traj.start_ms, video=video,
+                   hood_rows=hood, frame_step=cfg.frame_step, start_ms=None if traj.origin is None else traj.start_ms, video=video,
                    frame_count=frame_count, view_range=view_range)
 
     # ------------------------------------------------------------------ map side

@@ -41,7 +41,7 @@ def test_focal_auto_without_a_verdict_keeps_the_default(src):
     """No GPS trajectory, no scale check: the default focal length, and why."""
     cal = calibrate(src.video, config=CalibrationConfig(focal_auto=True))
     assert cal.method["focal_source"] == "default_700_at_1280"
-    assert cal.method["focal_auto"]["estimated"] is False and "default" in cal.method["focal_auto"]["why"]
+    assert cal.method["focal_auto"]["estimated"] is False and "GPS" in cal.method["focal_auto"]["why"]
     assert cal.focal == pytest.approx(350.0)
 
 
@@ -49,5 +49,7 @@ def test_focal_is_a_number_or_auto(src, capsys):
     with pytest.raises(SystemExit) as e:
         main(["calibrate", str(src.video), "--focal", "wide"])
     assert e.value.code == 2 and "--focal" in capsys.readouterr().err
+    assert main(["build-pixelmap", str(src.video), "--no-gps", "--focal", "auto"]) == 2  # nothing to estimate it from
+    assert "needs the GPS" in capsys.readouterr().err
     with pytest.raises(InputError):
         CalibrationConfig(focal=700.0, focal_auto=True).check()

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from annotation_tool.session import open_review, save_review
 from bddmap.cli import main
 from bddmap.core import schemas
 from bddmap.core.clipdir import ClipDir
@@ -69,16 +70,24 @@ def test_a_video_without_its_info_maps_with_no_gps(src, tmp_path, capsys):
     assert main(["build-pixelmap", str(video), "--info", str(src.info), "--quiet"]) == 0
     capsys.readouterr()
     assert json.loads((clip_dir / "trajectory.json").read_text())["geo_origin"] is not None
+    # a GPS clip's records are what they were before --no-gps and --focal auto existed (no rebuild of old folders)
+    assert "gps" not in json.loads((clip_dir / "clip.json").read_text())["produced_by"]["config"]
+    assert "focal_auto" not in json.loads((clip_dir / "calibration.json").read_text())["produced_by"]["config"]["calibration"]
 
     # exports: local metres work, GeoJSON says in one line why it cannot
     assert main(["build-pixelmap", str(video), "--no-gps", "--quiet"]) == 0
     capsys.readouterr()
+    # the review round trip keeps the null origin: LabelMe document -> annotation.json
+    session = open_review(clip_dir)
+    assert session.geo_origin is None and save_review(session).ok
+    saved = json.loads((clip_dir / "annotation.json").read_text())
+    assert saved["geo_origin"] is None and saved["source"] == "review" and saved["elements"]
     for fmt in ("bddmap", "nuscenes", "labelme", "masks"):
         assert main(["export", str(clip_dir), "--format", fmt, "--out", str(tmp_path / fmt), "--quiet"]) == 0, fmt
     capsys.readouterr()
     assert main(["export", str(clip_dir), "--format", "geojson", "--out", str(tmp_path / "gj"), "--quiet"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "without GPS" in err[0] and "elements.json" in err[0] and "Traceback" not in err[0]
+    assert len(err) == 1 and "without GPS" in err[0] and "annotation.json" in err[0] and "Traceback" not in err[0]
     assert not any((tmp_path / "gj").rglob("*.geojson"))
 
 
@@ -126,7 +135,10 @@ def test_a_static_camera_without_gps_is_rejected_in_one_line(src, tmp_path, caps
     assert len(err) == 1 and "rejected" in err[0] and "Traceback" not in err[0]
     clip = tmp_path / "clips" / "parked"
     m = json.loads((clip / "clip.json").read_text())
-    assert m["status"] == "rejected" and m["rejection"]["reason"] in ("no_visual_motion", "stationary", "no_key_frames")
+    # the calibration sees the lanes; every pair is "standing still" (measured: zero motion), so nothing to map
+    assert m["status"] == "rejected" and m["rejection"]["reason"] == "stationary"
+    assert m["rejection"]["details"]["measured_fraction"] > 0.9 and m["rejection"]["details"]["distance_travelled_m"] == 0.0
+    assert (clip / "calibration.json").is_file()  # the calibration came first and stays
     assert not (clip / "pixelmap.png").exists() and not (clip / "trajectory.json").exists()
 
 
@@ -179,11 +191,11 @@ def test_chain_poses_carries_gaps_and_holds_stops():
     assert st["pairs"] == 0 and np.allclose(poses[300], 0.0)
 
 
-@pytest.mark.parametrize("false_peak", [(0.0, 2.0, 4.0), (-0.6, 0.0, 0.0), (2.9, 0.0, 0.0)],
-                         ids=["sideways", "backwards", "a speed jump"])
+@pytest.mark.parametrize("false_peak", [(0.0, 2.0, 4.0), (-0.6, 0.0, 0.0), (2.9, 0.0, 0.0), (1.0, 0.0, -1.8)],
+                         ids=["sideways", "backwards", "a speed jump", "a sudden turn"])
 def test_a_false_peak_is_not_believed(false_peak):
     """10 m/s, then at frame 30 a match no car makes (a lead car to the side, cross traffic at a stop
-    moving back, 29 m/s out of 10): carried over at the car's speed instead."""
+    moving back, 29 m/s out of 10, 18 deg/s out of a straight): carried over at the car's speed instead."""
     fps, idx = 30.0, list(range(0, 61, 3))
 
     def measure(a, b, yaws):
@@ -194,3 +206,32 @@ def test_a_false_peak_is_not_believed(false_peak):
     poses, st = chain_poses(idx, measure, fps)
     assert abs(poses[60][1]) < 1e-9 and poses[60][0] == pytest.approx(20.0, rel=1e-6)
     assert st["pairs"] == len(idx) - 2
+
+
+def test_a_camera_that_stands_still_is_told_from_one_that_moves(src):
+    """The stillness of two BEV patches: the same frame twice (a parked camera) against frames 0.1 s
+    apart at speed."""
+    from bddmap.calibration.odometry import GroundOdometry
+    from bddmap.core.video import VideoReader
+    from bddmap.trajectory.visual import ODOMETRY, _stillness
+
+    cam = json.loads(src.camera.read_text())
+    odo = GroundOdometry(cam["K"], cam["camera_from_ego"], (cam["width"], cam["height"]), cam["hood_rows"], ODOMETRY)
+    with VideoReader(src.video) as r:
+        a, b = (cv2.cvtColor(r.read(i), cv2.COLOR_BGR2GRAY) for i in (150, 153))
+    pa, pb = odo.patch(150, a), odo.patch(153, b)
+    assert _stillness(pa, pa) == 0.0
+    assert _stillness(pa, pb) > VisualConfig().still_ratio
+
+
+def test_a_rejected_calibration_without_gps_leaves_no_trajectory(src, tmp_path, capsys):
+    """Without GPS the trajectory comes after the calibration: a calibration rejected on a rerun removes it."""
+    video, clip_dir = _video_alone(src, tmp_path)
+    assert main(["build-pixelmap", str(video), "--no-gps", "--quiet"]) == 0
+    assert (clip_dir / "trajectory.json").is_file()
+    capsys.readouterr()
+    # a 1.5 m lane puts the camera about 0.6 m up, below what the calibration accepts (0.8 m)
+    assert main(["build-pixelmap", str(video), "--no-gps", "--lane-width", "1.5", "--quiet"]) == 1
+    assert "implausible_extrinsic" in capsys.readouterr().err
+    for name in ("calibration.json", "trajectory.json", "pixelmap.json", "pixelmap.png", "elements.json"):
+        assert not (clip_dir / name).exists(), name

@@ -213,7 +213,7 @@ def test_video_agrees_with_truth_lines(synth_clip, roll):
     assert np.median([bright[k] for k in both]) > 140
     assert np.median([darkv[k] for k in both]) < np.median([bright[k] for k in both]) - 60
     # the truth map is in the pipeline's world frame: the ego's own lane centre ahead is plain asphalt
-    frames, poses, cam = decode(r.video), load(r.poses)["frames"], load(r.camera)
+    frames, cam = decode(r.video), load(r.camera)
     K, C = np.array(cam["K"]), np.array(cam["camera_from_ego"])
     uv, _ = G.project_ego_points(K, C, np.array([[6.0, 0, 0], [9.0, 0, 0]]))
     lane = [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY)[int(round(v)), int(round(u))] for f in frames[::10] for u, v in uv]

@@ -57,7 +57,11 @@ class CalibrationConfig:
     detector: DetectorConfig = field(default_factory=DetectorConfig)
 
     def to_json(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if not self.focal_auto:  # the record of a calibration without --focal auto as it always was
+            for k in ("focal_auto", "focal_range", "focal_rounds"):
+                d.pop(k)
+        return d
 
     def check(self) -> "CalibrationConfig":
         if self.focal is not None and not self.focal > 0:

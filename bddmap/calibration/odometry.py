@@ -154,7 +154,7 @@ class GroundOdometry:
             if step > 0 and abs(y_best - tried[k - 1][0] - step) < 1e-9:
                 off = parabola_peak_offset(tried[k - 1][1][1], best[1], tried[k + 1][1][1])
                 refined = self._coarse(pa, pb, y_best + off * step) if abs(off) > 0.05 else None
-                best = refined if refined is not None else best
+                best = refined if refined is not None and refined[1] >= best[1] else best
         P = best[0]
         m1 = register_pair(b, a, pb, pa, P, np.zeros(3), self.fine)
         if m1 is None:

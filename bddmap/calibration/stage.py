@@ -103,7 +103,7 @@ import numpy as np
 from ..core.errors import RejectedClip
 from ..core.geometry import camera_from_ego, image_from_camera
 from ..core.products import Calibration
-from ..core.stage import ClipStage, StageResult, run_clip_stage
+from ..core.stage import ClipStage, StageResult, downstream_files, run_clip_stage
 from ..core.video import probe
 from .candidates import _FrameSampler, candidate_mask, motion_partner, read_candidates, spread_order
 from .config import CalibrationConfig
@@ -166,29 +166,45 @@ def _auto_focal(args, rest, cfg: CalibrationConfig) -> Calibration:
     height, or ``--height``), the GPS the longitudinal one; a focal length f0 off the true f makes
     the road run f / f0 x too slow in the camera, so the scale check's GPS / visual speed ratio r
     gives f = f0 r.  Repeated from there (the pitch moves a little with f) until r is within 1 %,
-    at most ``focal_rounds`` times; f stays within ``focal_range`` (px at 1280 width)."""
-    probe_cfg = replace(cfg, focal_auto=False, strict=False, motion=replace(cfg.motion, enabled=False))
-    W = int(args[1][0]) if args[1] is not None else int(probe(args[0]).width)
-    lo, hi = (v * W / 1280.0 for v in cfg.focal_range)
-    f = default_focal(W)
-    rounds = []
-    for _ in range(max(1, cfg.focal_rounds)):
-        cal = _calibrate(*args, replace(probe_cfg, focal=f), *rest)
+    at most ``focal_rounds`` times; f stays within ``focal_range`` (px at 1280 width).  Without
+    what it needs (a trajectory, decoded frames) or when a round finds no ratio, the last focal
+    length that had one (else the default) is kept, and the record says why."""
+    plain = replace(cfg, focal_auto=False)
+    video, size, trajectory = args
+    W = int(size[0]) if size is not None else int(probe(video).width)
+    f0 = default_focal(W)
+    rec = {"rounds": [], "range_px": [round(v * W / 1280.0, 1) for v in cfg.focal_range], "estimated": False,
+           "clamped": False, "why": "no GPS trajectory to compare with" if trajectory is None else
+           "a lanes file: no frames decoded for the scale check" if rest[0] is not None else None}
+    f = f0
+    if rec["why"] is None:
+        f, rec = _focal_rounds(args, rest, replace(plain, strict=False, motion=replace(cfg.motion, enabled=False)), W, rec)
+    final = _calibrate(*args, replace(plain, focal=f if rec["estimated"] else None), *rest)
+    method = {**final.method, "focal_source": "auto" if rec["estimated"] else "default_700_at_1280", "focal_auto": rec}
+    return replace(final, method=method)
+
+
+def _focal_rounds(args, rest, probe_cfg: CalibrationConfig, W: int, rec: dict) -> tuple[float, dict]:
+    """The rounds of step 10 -> (the focal length, the record)."""
+    lo, hi = rec["range_px"]
+    f, good = default_focal(W), None
+    for _ in range(max(1, probe_cfg.focal_rounds)):
+        try:
+            cal = _calibrate(*args, replace(probe_cfg, focal=f), *rest)
+        except RejectedClip as r:  # (the probe has no height from motion: its prior height may be implausible)
+            rec["rounds"].append({"focal_px": round(f, 2), "ratio": None, "why": r.reason})
+            break
         r = (cal.quality.get("gps_to_visual_speed") or {}).get("median")
-        rounds.append({"focal_px": round(f, 2), "ratio": r})
+        rec["rounds"].append({"focal_px": round(f, 2), "ratio": r})
         if r is None:
             break
-        f_next = float(np.clip(f * r, lo, hi))
+        good = f_next = float(np.clip(f * r, lo, hi))
         if abs(r - 1.0) < 0.01 or f_next == f:
             break
         f = f_next
-    ok = rounds[-1]["ratio"] is not None
-    rec = {"rounds": rounds, "range_px": [round(lo, 1), round(hi, 1)], "estimated": ok,
-           "clamped": ok and (f <= lo or f >= hi),
-           "why": "ok" if ok else "no scale check verdict: the default focal length is kept"}
-    final = _calibrate(*args, replace(cfg, focal_auto=False, focal=f if ok else None), *rest)
-    method = {**final.method, "focal_source": "auto" if ok else "default_700_at_1280", "focal_auto": rec}
-    return replace(final, method=method)
+    if good is None:
+        return default_focal(W), {**rec, "why": "no scale check verdict: the default focal length is kept"}
+    return good, {**rec, "estimated": True, "clamped": good <= lo or good >= hi, "why": "ok"}
 
 
 def _calibrate(video, image_size, trajectory, cfg: CalibrationConfig, lanes, rotation: int, frame_count, fps,
@@ -391,6 +407,9 @@ def _check_scale(cal: Calibration, sampler, read: _Candidates, trajectory, cfg: 
 # =========================================================================== the stage
 #: the calibration stage's files: ``calibration.json`` carries its record
 CALIBRATION = ClipStage(STAGE, "calibration", reject_details=True)
+#: ... of a clip without GPS, whose trajectory comes after it: a rejection removes that too
+CALIBRATION_BEFORE_TRAJECTORY = ClipStage(STAGE, "calibration", reject_details=True,
+                                          remove_on_reject=(*downstream_files(STAGE), "trajectory"))
 
 
 def run_stage(clip, config: CalibrationConfig = CalibrationConfig(), lanes_path=None, force: bool = False, quiet: bool = True) -> StageResult:
@@ -402,6 +421,7 @@ def run_stage(clip, config: CalibrationConfig = CalibrationConfig(), lanes_path=
     video, _ = clip.source_paths(manifest)
     stage_cfg = {"calibration": config.check().to_json(), "lanes_file": str(lanes_path) if lanes_path else None}
     gps = manifest.get("info") is not None  # without GPS the trajectory comes after, from the camera
+    stage = CALIBRATION if gps else CALIBRATION_BEFORE_TRAJECTORY
     inputs = {"video": video, "trajectory": clip.path("trajectory")} if gps else {"video": video}
     if lanes_path is not None:
         inputs["lanes"] = Path(lanes_path)
@@ -428,5 +448,5 @@ def run_stage(clip, config: CalibrationConfig = CalibrationConfig(), lanes_path=
             "candidates": cal.candidates,
         }
 
-    return run_clip_stage(clip, CALIBRATION, stage_cfg, inputs, compute=compute, save=save,
+    return run_clip_stage(clip, stage, stage_cfg, inputs, compute=compute, save=save,
                           load=clip.load_calibration, report=report, force=force, blame=video)

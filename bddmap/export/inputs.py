@@ -76,6 +76,9 @@ def load_poses(clip: ClipDir, ann: Annotation | None = None, ann_name: str = "th
     if ann is not None:
         if "clip_id" in d and d["clip_id"] != ann.clip_id:
             raise InputError(f"$.clip_id: {d['clip_id']!r} but {ann_name} is of clip {ann.clip_id!r}", path)
+        if (d.get("geo_origin") is None) != (ann.geo_origin is None):  # one mapped with GPS, the other without
+            raise InputError(f"$.geo_origin: {'null' if d.get('geo_origin') is None else 'set'} but "
+                             f"{'null' if ann.geo_origin is None else 'set'} in {ann_name}: not the same world frame", path)
         if isinstance(d.get("geo_origin"), dict) and ann.geo_origin is not None:
             g = d["geo_origin"]
             for key in ("latitude", "longitude"):

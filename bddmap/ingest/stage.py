@@ -134,7 +134,7 @@ def ingest(
     check_clip_id(video.stem, video, VIDEO_NAME_HINT)
     clip = ClipDir(Path(clip_dir) if clip_dir is not None else default_clip_dir(video))
     check_clip_folder(clip, video.stem)
-    cfg = {**asdict(config), "gps": not no_gps}
+    cfg = {**asdict(config), "gps": False} if no_gps else asdict(config)  # (a GPS clip's record as before)
     inputs = {"video": video, "info": info_path} if info_path is not None else {"video": video}
 
     def is_current() -> bool:

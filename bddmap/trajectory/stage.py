@@ -67,6 +67,7 @@ from .visual import ODOMETRY, VisualConfig, visual_trajectory
 
 __all__ = [
     "REASONS",
+    "VISUAL_REASONS",
     "STAGE",
     "compute_trajectory",
     "run_stage",
@@ -85,6 +86,8 @@ REASONS = (
     "implausible_speed",
     "speed_mismatch",
 )
+#: ... and of a trajectory from the camera (``--no-gps``, ``bddmap.trajectory.visual``)
+VISUAL_REASONS = ("too_short", "no_visual_motion", "stationary")
 
 
 # =========================================================================== result
@@ -421,7 +424,8 @@ def _run_visual(clip: ClipDir, manifest: dict, video, config: TrajectoryConfig, 
         raise InputError("this clip was ingested without GPS (--no-gps): its trajectory comes from the camera and "
                          "needs calibration.json first (bddmap calibrate --no-gps, or bddmap build-pixelmap --no-gps)",
                          clip.path("clip"))
-    stage_cfg = {"trajectory": config.to_json(), "visual": VisualConfig().to_json(), "odometry": ODOMETRY.to_json(),
+    used = {k: getattr(config, k) for k in ("min_duration_s", "min_distance_m", "moving_speed_mps")}  # (no GPS fields)
+    stage_cfg = {"trajectory": used, "visual": VisualConfig().to_json(), "odometry": ODOMETRY.to_json(),
                  "fps": manifest["fps"], "frame_count": manifest["frame_count"]}
 
     def compute() -> Trajectory:

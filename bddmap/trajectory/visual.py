@@ -4,21 +4,28 @@ The ground-plane visual odometry of :mod:`bddmap.calibration.odometry` chained o
 the whole clip, at the calibration's camera (its height, so the map's scale, comes
 from ``--height`` or the lane-width prior: nothing else measures it without GPS):
 
-1. **Frames**: one decode of the video, every ``round(fps / rate_hz)``-th frame, each
-   warped to its BEV patch (grey, band-passed).  What does not move with the road
-   (the hood's edge, H.264 skip blocks, a windscreen reflection) is the median of up
-   to ``background_samples`` patches spread over the clip; it is removed from each.
-2. **Chain**: each sample is matched against the last sample that was matched (the
-   *reference*), trying the turn so far (the last measured yaw rate times the gap)
-   and its neighbours ``yaw_offsets_deg`` for the coarse match.  A sample that does
-   not match keeps the reference (a slow or stopped car: the motion is too small to
-   see) until the reference is ``max_hold_s`` old; then the motion of the unmatched
-   span is carried on at the last measured velocity for at most ``max_carry_s`` after
-   that match (at speed the road matches; a long run of misses is a stop), and the
-   span is counted as unmeasured.  A match is believed only when it is a car's
-   motion: forward, hardly sideways, turning and changing speed smoothly
-   (``_plausible``); a lead car or cross traffic at a stop gives false peaks.
-3. **Poses**: the chained poses at the samples, linearly interpolated to every frame
+1. **Frames**: one decode of the video, every ``round(fps / rate_hz)``-th frame (the
+   samples), each warped to its BEV patch (grey, band-passed).
+2. **Pairs**: two patches ``max_hold_s`` apart or more that hardly differ
+   (``_stillness`` below ``still_ratio``) are a camera standing still: zero motion,
+   measured (over 0.1 s a creeping car looks still too).  Otherwise what does not move
+   with the road (the hood's edge, H.264 skip blocks, a lead car, a line the car
+   follows) is the median of ``background_window`` samples ``background_stride``
+   apart about the later one; it is removed from both, and where it is strong
+   (``static_level``) they are weighted down; then the pair is matched
+   (:meth:`GroundOdometry.measure`) trying the turn so far and ``yaw_offsets_deg``
+   about it for the coarse match.
+3. **Chain**: each sample is matched against the last sample that was matched (the
+   *reference*).  A match is believed only when it is a car's motion: forward,
+   hardly sideways, its turn rate and speed changing smoothly (``_plausible``;
+   a lead car, oncoming traffic at a stop, repeated patterns give false peaks).  A
+   sample that does not match keeps the reference (a slow car moves too little to
+   see) until the reference is ``max_hold_s`` old; then the span is carried on at
+   the last measured velocity for at most ``max_carry_s`` after that match (at
+   speed the road matches; a long run of misses is a stop), and counted as
+   unmeasured.  Each matched pair's turn rate is then replaced by the median of
+   ``smooth_pairs`` about it.
+4. **Poses**: the chained poses at the samples, linearly interpolated to every frame
    (yaw unwrapped); speed = path length per time (centred over +-0.5 s); ``moving``
    above ``moving_speed_mps``.
 
@@ -26,8 +33,9 @@ World frame: the first frame's ego frame (x forward, y left, yaw 0), no geodetic
 origin (``geo_origin`` null in every product).  The report says what was measured:
 ``source`` ``visual_odometry``, the pairs matched, the fraction of the clip's time
 covered by matches, the height and where it came from.  A clip whose road gives
-matches for less than ``min_measured_fraction`` of its moving time is rejected
-``no_visual_motion``; one that travels less than ``min_distance_m`` ``stationary``.
+matches (or stillness) for less than ``min_measured_fraction`` of its time is
+rejected ``no_visual_motion``; one that travels less than ``min_distance_m``
+``stationary``.
 """
 
 from __future__ import annotations
@@ -38,7 +46,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from ..calibration.odometry import GroundOdometry, OdometryConfig
+from ..calibration.odometry import GroundOdometry, OdometryConfig, PairMotion
 from ..core.errors import RejectedClip
 from ..core.products import Calibration, Trajectory
 from ..core.progress import progress
@@ -70,10 +78,13 @@ class VisualConfig:
     max_reverse_m: float = 0.1  # backwards at most this (reversing is not modelled)
     max_lateral_ratio: float = 0.1  # |lateral| <= ratio x |forward| + max_lateral_m
     max_lateral_m: float = 0.1
-    max_yaw_change_deg_s: float = 15.0  # |yaw - the turn so far| <= this x the pair's time + max_yaw_jump_deg
-    max_yaw_jump_deg: float = 0.5
-    max_speed_jump_mps: float = 3.0  # |speed - the last measured| <= this + max_accel_mps2 x the time since that match
-    max_accel_mps2: float = 8.0
+    max_yaw_jump_deg: float = 0.4  # |yaw - the turn so far at its rate| <= this + max_yaw_accel_deg_s2 x the pair's
+    max_yaw_accel_deg_s2: float = 30.0  # time x the time since the last match (a turn rate changes smoothly)
+    max_yaw_rate_deg_s: float = 30.0  # the turn rate predicted for the next match at most this
+    max_speed_jump_mps: float = 1.5  # |speed - the last measured| <= this + max_accel_mps2 x the time since that match
+    max_accel_mps2: float = 4.0
+    max_accel_s: float = 2.0  # ... checked up to this long after the last match (then the speed is not known)
+    still_ratio: float = 0.3  # patches that differ less than this (_stillness): the camera stands still (0: off)
     smooth_pairs: int = 5  # each pair's turn rate: the median of this many matched pairs about it (1: as measured)
     max_carry_s: float = 2.0  # an unmatched span is carried at the last velocity for at most this long (then: stopped)
 
@@ -97,9 +108,13 @@ def _plausible(m, predicted, dt: float, since: float | None, config: VisualConfi
         return False
     if abs(m.lateral) > config.max_lateral_ratio * abs(m.forward) + config.max_lateral_m:
         return False
-    if since is not None and abs(m.forward - predicted[0]) / dt > config.max_speed_jump_mps + config.max_accel_mps2 * since:
+    # the speed's change: after a long gap nothing is known of it (and a wrong first match must not lock the chain)
+    if since is not None and since <= config.max_accel_s and abs(m.forward - predicted[0]) / dt > (
+            config.max_speed_jump_mps + config.max_accel_mps2 * since):
         return False
-    return abs(m.yaw - predicted[2]) <= config.max_yaw_change_deg_s * dt + config.max_yaw_jump_deg
+    turn = config.max_yaw_jump_deg + config.max_yaw_accel_deg_s2 * dt * min(since if since is not None else 1.0,
+                                                                           config.max_accel_s)
+    return abs(m.yaw - predicted[2]) <= turn
 
 
 def chain_poses(indices, measure, fps: float, config: VisualConfig = VisualConfig()):
@@ -133,6 +148,8 @@ def chain_poses(indices, measure, fps: float, config: VisualConfig = VisualConfi
         if m is not None:
             steps.append((ref, i, m.forward, m.lateral, m.yaw, True))
             rate = np.array([m.forward, m.lateral, m.yaw]) / gap
+            lim = config.max_yaw_rate_deg_s / fps
+            rate[2] = float(np.clip(rate[2], -lim, lim))
             pairs += 1
             measured += gap / fps
             ref = last = i
@@ -159,6 +176,18 @@ def _recompose(steps, first: int, k: int) -> dict:
             j += 1
         poses[b] = _compose(poses[a], fwd, lat, yaw)
     return poses
+
+
+def _stillness(pa, pb) -> float:
+    """How much two BEV patches differ where both see the road: the median |difference| over the median
+    |value| (band-passed grey).  A camera that stands still sees the same road (about 0.1, the codec's
+    noise); one that moves sees it move (over 0.1 s: 0.2-0.4 at 1-3 m/s, 0.45 and more from 5 m/s on
+    synthetic clips; over the 0.5 s a still verdict needs, more).  ``static_weight`` is not applied: the
+    median is robust to a hood edge or an overlay."""
+    m = pa[1] & pb[1]
+    if not m.any():
+        return float("inf")
+    return float(np.median(np.abs(pa[0][m] - pb[0][m])) / max(float(np.median(np.abs(pa[0][m]))), 1e-6))
 
 
 def _read_patches(video, n: int, step: int, odo: GroundOdometry, quiet: bool) -> list[int]:
@@ -210,7 +239,13 @@ def visual_trajectory(video, cal: Calibration, fps: float, frame_count: int,
             backgrounds[k0] = (bg, w)
         return backgrounds[k0]
 
+    hold = max(1, int(round(visual.max_hold_s * fps)))
+
     def measure(a, b, yaws):
+        # standing still: judged over a held reference only (0.1 s of a creeping car look still too)
+        if (visual.still_ratio and b - a >= hold
+                and _stillness(odo.patch(a, None), odo.patch(b, None)) < visual.still_ratio):
+            return PairMotion(a=a, b=b, forward=0.0, lateral=0.0, yaw=0.0, psr=float("inf"), rotation=True)
         odo.background, odo.static_weight = background(pos[b])
         return odo.measure(a, None, b, None, yaws=yaws)
 
@@ -245,7 +280,7 @@ def _trajectory(poses: dict, n: int, fps: float, stats: dict, duration: float, r
         raise RejectedClip(
             f"the road's texture gave the camera's motion for {100 * frac:.0f} % of the clip ({stats['pairs']} of "
             f"{stats['tried']} frame pairs matched, at least {100 * visual.min_measured_fraction:g} % needed): the "
-            f"camera does not move, or sees no road texture", reason="no_visual_motion", stage=STAGE, details=report)
+            f"camera sees no road texture, or what it sees moves on its own", reason="no_visual_motion", stage=STAGE, details=report)
     if distance < config.min_distance_m:
         raise RejectedClip(f"the camera travels {distance:.1f} m during the clip (less than {config.min_distance_m:g} m): "
                            "nothing to map", reason="stationary", stage=STAGE, details=report)
