@@ -235,3 +235,27 @@ def test_a_rejected_calibration_without_gps_leaves_no_trajectory(src, tmp_path, 
     assert "implausible_extrinsic" in capsys.readouterr().err
     for name in ("calibration.json", "trajectory.json", "pixelmap.json", "pixelmap.png", "elements.json"):
         assert not (clip_dir / name).exists(), name
+
+
+def test_the_visual_trajectory_holds_a_window_of_patches_not_the_clip(src, monkeypatch):
+    """Memory does not grow with the clip: the patches behind the reference and the background window go."""
+    from bddmap.calibration.config import CalibrationConfig
+    from bddmap.calibration.odometry import GroundOdometry
+    from bddmap.calibration.stage import calibrate
+    from bddmap.trajectory.visual import visual_trajectory
+
+    cam = json.loads(src.camera.read_text())
+    cal = calibrate(src.video, config=CalibrationConfig(height=cam["camera_height"]))
+    held = []
+    measure = GroundOdometry.measure
+
+    def counting(self, *args, **kw):
+        held.append(len(self._patches))
+        return measure(self, *args, **kw)
+
+    monkeypatch.setattr(GroundOdometry, "measure", counting)
+    traj = visual_trajectory(src.video, cal, 30.0, 360)
+    v = VisualConfig()
+    window = v.background_window * v.background_stride + int(v.max_hold_s * 10) + 4  # samples
+    assert held and max(held) <= window < 120 / 2  # (120 samples in the clip)
+    assert traj.report["distance_travelled_m"] > 50

@@ -5,7 +5,9 @@ the whole clip, at the calibration's camera (its height, so the map's scale, com
 from ``--height`` or the lane-width prior: nothing else measures it without GPS):
 
 1. **Frames**: one decode of the video, every ``round(fps / rate_hz)``-th frame (the
-   samples), each warped to its BEV patch (grey, band-passed).
+   samples), each warped to its BEV patch (grey, band-passed), as the chain reaches it;
+   patches behind the reference and the background window are dropped (memory does
+   not grow with the clip).
 2. **Pairs**: two patches ``max_hold_s`` apart or more that hardly differ
    (``_stillness`` below ``still_ratio``) are a camera standing still: zero motion,
    measured (over 0.1 s a creeping car looks still too).  Otherwise what does not move
@@ -190,16 +192,27 @@ def _stillness(pa, pb) -> float:
     return float(np.median(np.abs(pa[0][m] - pb[0][m])) / max(float(np.median(np.abs(pa[0][m]))), 1e-6))
 
 
-def _read_patches(video, n: int, step: int, odo: GroundOdometry, quiet: bool) -> list[int]:
-    """Decode every ``step``-th frame once into its BEV patch (kept by ``odo``) -> the sample indices."""
-    out = []
-    with VideoReader(video, frame_count=n) as reader, \
-            progress(total=len(range(0, n, step)), desc="visual odometry: frames", quiet=quiet, unit="frame") as bar:
-        for i, frame in reader.iter_frames(0, n, step):
-            odo.patch(i, cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
-            out.append(i)
-            bar.update(1)
-    return out
+class _Samples:
+    """The samples' BEV patches, decoded as the chain needs them and dropped behind it: a clip of any
+    length holds only the background window and the reference (``GroundOdometry`` keeps them)."""
+
+    def __init__(self, reader: VideoReader, n: int, step: int, odo: GroundOdometry):
+        self.idx = list(range(0, n, step))
+        self.pos = {i: k for k, i in enumerate(self.idx)}
+        self._frames = reader.iter_frames(0, n, step)
+        self._next = 0  # the next sample to decode
+        self.odo = odo
+
+    def need(self, k: int) -> None:
+        """Decode the samples up to position ``k`` (clamped to the last)."""
+        k = min(k, len(self.idx) - 1)
+        while self._next <= k:
+            i, frame = next(self._frames)
+            self.odo.patch(i, cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
+            self._next += 1
+
+    def patch(self, i: int):
+        return self.odo.patch(i, None)
 
 
 def visual_trajectory(video, cal: Calibration, fps: float, frame_count: int,
@@ -218,43 +231,51 @@ def visual_trajectory(video, cal: Calibration, fps: float, frame_count: int,
     step = max(1, int(round(fps / visual.rate_hz)))
     hood = 0 if cal.hood_v is None else cal.height_px - int(cal.hood_v)
     odo = GroundOdometry(cal.K, cal.camera_from_ego, (cal.width, cal.height_px), hood, odometry)
-    idx = _read_patches(video, n, step, odo, quiet)
-    pos = {i: k for k, i in enumerate(idx)}
+    with VideoReader(video, frame_count=n) as reader:
+        samples = _Samples(reader, n, step, odo)
+        measure = _pair_measure(samples, visual, max(1, int(round(visual.max_hold_s * fps))))
+        with progress(total=len(samples.idx) - 1, desc="visual odometry", quiet=quiet, unit="pair") as bar:
+            def counted(a, b, yaws):
+                bar.update(1)
+                return measure(a, b, yaws)
+            poses, stats = chain_poses(samples.idx, counted, fps, visual)
+    return _trajectory(poses, n, fps, stats, duration, report, config, visual)
 
+
+def _pair_measure(samples: _Samples, visual: VisualConfig, hold: int):
+    """``measure(a, b, yaws)`` of the chain: stillness over a held reference, else the background about
+    ``b`` removed and the pair matched (module docstring, step 2)."""
+    odo, idx, pos = samples.odo, samples.idx, samples.pos
+    half = visual.background_window // 2 * visual.background_stride
     backgrounds: dict[int, tuple] = {}
 
-    def background(k: int):
-        """What does not move with the road about sample k: the median of the samples
-        ``background_stride`` apart within ``background_window`` of it (computed every
-        ``background_every`` samples)."""
-        k0 = k - k % visual.background_every
-        if k0 not in backgrounds:  # (median, static weight)
-            half = visual.background_window // 2 * visual.background_stride
+    def background(k0: int):
+        """(median, static weight) of the samples ``background_stride`` apart within the window about k0."""
+        if k0 not in backgrounds:
             win = idx[max(0, k0 - half): k0 + half + 1: visual.background_stride]
-            bg = np.median(np.stack([odo.patch(i, None)[0] for i in win]), axis=0) if len(win) >= visual.min_background else None
+            bg = np.median(np.stack([samples.patch(i)[0] for i in win]), axis=0) if len(win) >= visual.min_background else None
             w = None
             if bg is not None and visual.static_level:  # a line the car follows: no evidence of motion, only of standing still
                 strong = cv2.GaussianBlur(np.abs(bg), (0, 0), 2.0)
                 w = np.clip(1.0 - strong / visual.static_level, 0.0, 1.0).astype(np.float32)
+            backgrounds.clear()  # (the chain only moves on)
             backgrounds[k0] = (bg, w)
         return backgrounds[k0]
 
-    hold = max(1, int(round(visual.max_hold_s * fps)))
-
     def measure(a, b, yaws):
+        kb = pos[b]
+        k0 = kb - kb % visual.background_every
+        samples.need(k0 + half)
+        samples.need(kb)
+        # nothing before the reference or the window is needed again (both only move on)
+        odo.forget(before=idx[max(0, min(pos[a], k0 - half))])
         # standing still: judged over a held reference only (0.1 s of a creeping car look still too)
-        if (visual.still_ratio and b - a >= hold
-                and _stillness(odo.patch(a, None), odo.patch(b, None)) < visual.still_ratio):
+        if visual.still_ratio and b - a >= hold and _stillness(samples.patch(a), samples.patch(b)) < visual.still_ratio:
             return PairMotion(a=a, b=b, forward=0.0, lateral=0.0, yaw=0.0, psr=float("inf"), rotation=True)
-        odo.background, odo.static_weight = background(pos[b])
+        odo.background, odo.static_weight = background(k0)
         return odo.measure(a, None, b, None, yaws=yaws)
 
-    with progress(total=len(idx) - 1, desc="visual odometry: pairs", quiet=quiet, unit="pair") as bar:
-        def counted(a, b, yaws):
-            bar.update(1)
-            return measure(a, b, yaws)
-        poses, stats = chain_poses(idx, counted, fps, visual)
-    return _trajectory(poses, n, fps, stats, duration, report, config, visual)
+    return measure
 
 
 def _trajectory(poses: dict, n: int, fps: float, stats: dict, duration: float, report: dict,
