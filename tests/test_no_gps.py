@@ -259,3 +259,20 @@ def test_the_visual_trajectory_holds_a_window_of_patches_not_the_clip(src, monke
     window = v.background_window * v.background_stride + int(v.max_hold_s * 10) + 4  # samples
     assert held and max(held) <= window < 120 / 2  # (120 samples in the clip)
     assert traj.report["distance_travelled_m"] > 50
+
+
+def test_a_rebuilt_visual_trajectory_warns_for_the_annotation_drawn_on_the_old_one(src, tmp_path, capsys):
+    """Without GPS the trajectory is the world frame: rebuilt with another camera height, it scales the
+    world about the first frame, and a reviewed annotation.json no longer lines up: the command says so."""
+    video, clip_dir = _video_alone(src, tmp_path)
+    cam = json.loads(src.camera.read_text())
+    h = cam["camera_height"]
+    assert main(["build-pixelmap", str(video), "--no-gps", "--height", f"{h:.4f}", "--quiet"]) == 0
+    assert save_review(open_review(clip_dir)).ok  # the reviewer's work, in this trajectory's world
+    capsys.readouterr()
+    assert main(["build-pixelmap", str(video), "--no-gps", "--height", f"{h * 1.1:.4f}", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "warning" in err and "annotation.json" in err and "review it again" in err
+    rep = json.loads((clip_dir / "trajectory.json").read_text())["report"]
+    assert rep["world_moved_m"] > 1.0  # 10 % of a trajectory over 50 m long
+    assert (clip_dir / "annotation.json").is_file()  # the work itself is never touched

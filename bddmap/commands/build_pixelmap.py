@@ -9,6 +9,7 @@ from pathlib import Path
 from ..calibration.odometry import quality_warnings, scale_summary
 from ..core.validate import positive_float
 from ..pipeline import PipelineConfig, process_clip
+from ..trajectory.stage import world_moved_warning
 from ..trajectory.visual import visual_summary
 from .common import (add_camera_options, add_force, add_no_gps, add_quiet, add_trajectory_options, camera_config, map_resolution,
                      trajectory_config, usage_error)
@@ -50,7 +51,11 @@ def run(args) -> int:
         print(f"{args.video}: warning: {warning}", file=sys.stderr)
     done = ", ".join(f"{k} {v}" for k, v in res.stages.items())
     if args.no_gps:
-        print(f"{args.video}: without GPS: {visual_summary(res.clip.load_trajectory().report)}", file=sys.stderr)
+        traj = res.clip.load_trajectory()
+        print(f"{args.video}: without GPS: {visual_summary(traj.report)}", file=sys.stderr)
+        moved = world_moved_warning(res.clip, traj) if res.stages.get("trajectory") == "done" else None
+        if moved:
+            print(f"{args.video}: warning: {moved}", file=sys.stderr)
     print(
         f"{res.clip.root}: accepted: {m['frames_written']} frames, pixel map {m['width']} x {m['height']} px "
         f"({m['width'] * m['resolution']:.0f} x {m['height'] * m['resolution']:.0f} m at {m['resolution']} m/px), "

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..core.errors import RejectedClip
 from ..ingest.stage import ingest
-from ..trajectory.stage import run_stage
+from ..trajectory.stage import run_stage, world_moved_warning
 from .common import add_force, add_no_gps, add_quiet, add_trajectory_options, trajectory_config
 from ..trajectory.visual import visual_summary
 
@@ -40,6 +40,9 @@ def run(args) -> int:
     state = "up to date" if res.skipped else "trajectory written"
     if rep.get("source") == "visual_odometry":
         print(f"{res.clip.path('trajectory')}: {state}: {t.frame_count} frames, {visual_summary(rep)}")
+        moved = None if res.skipped else world_moved_warning(res.clip, t)
+        if moved:
+            print(f"{args.video}: warning: {moved}", file=sys.stderr)
         return 0
     print(
         f"{res.clip.path('trajectory')}: {state}: {t.frame_count} frames, "

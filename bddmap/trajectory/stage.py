@@ -68,6 +68,7 @@ from .visual import ODOMETRY, VisualConfig, visual_trajectory
 __all__ = [
     "REASONS",
     "VISUAL_REASONS",
+    "world_moved_warning",
     "STAGE",
     "compute_trajectory",
     "run_stage",
@@ -429,9 +430,36 @@ def _run_visual(clip: ClipDir, manifest: dict, video, config: TrajectoryConfig, 
                  "fps": manifest["fps"], "frame_count": manifest["frame_count"]}
 
     def compute() -> Trajectory:
-        return visual_trajectory(video, clip.load_calibration(), float(manifest["fps"]), int(manifest["frame_count"]),
+        before = _previous_visual(clip)
+        traj = visual_trajectory(video, clip.load_calibration(), float(manifest["fps"]), int(manifest["frame_count"]),
                                  config, quiet=quiet)
+        if before is not None and before.frame_count == traj.frame_count:
+            moved = float(np.hypot(traj.x - before.x, traj.y - before.y).max())
+            if moved > 0.05:  # the world frame is this trajectory: what was drawn in the old one moved with it
+                traj.report["world_moved_m"] = round(moved, 3)
+        return traj
 
     return run_clip_stage(clip, VISUAL_TRAJECTORY, stage_cfg, {"video": video, "calibration": clip.path("calibration")},
                           compute=compute, save=_saver(clip, manifest), load=clip.load_trajectory, report=_report,
                           force=force, blame=video)
+
+
+def _previous_visual(clip: ClipDir) -> Trajectory | None:
+    """The visual trajectory a reviewed ``annotation.json`` of the clip was drawn on, if both exist."""
+    if not (clip.exists("annotation") and clip.exists("trajectory")):
+        return None
+    try:
+        old = clip.load_trajectory()
+    except InputError:
+        return None
+    return old if old.origin is None else None
+
+
+def world_moved_warning(clip: ClipDir, traj: Trajectory) -> str | None:
+    """The warning for a clip without GPS whose trajectory, rebuilt, moved the world under its annotation."""
+    moved = traj.report.get("world_moved_m")
+    if moved is None or not clip.exists("annotation"):
+        return None
+    return (f"the trajectory from the camera was rebuilt and its world moved by up to {moved:.2f} m (without GPS the "
+            f"trajectory is the world frame): annotation.json was drawn in the old one and no longer lines up with "
+            f"the map; review it again (bddmap review {clip.root})")
