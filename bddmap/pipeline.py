@@ -56,14 +56,11 @@ def process_clip(video, info=None, clip_dir=None, config: PipelineConfig = Pipel
     res = ClipResult(clip, "accepted")
     res.stages["ingest"] = "skipped" if ing.skipped else "done"
     try:
-        order = ("calibration", "trajectory") if no_gps else ("trajectory", "calibration")
-        for name in order:
-            if name == "trajectory":
-                r = trajectory.run_stage(clip, config.trajectory, force=force, quiet=quiet)
-            else:
-                r = calibration.run_stage(clip, config.calibration, lanes_path=config.lanes_path, force=force,
-                                          quiet=quiet)
-            res.stages[name] = "skipped" if r.skipped else "done"
+        stages = {"trajectory": lambda: trajectory.run_stage(clip, config.trajectory, force=force, quiet=quiet),
+                  "calibration": lambda: calibration.run_stage(clip, config.calibration, lanes_path=config.lanes_path,
+                                                               force=force, quiet=quiet)}
+        for name in (("calibration", "trajectory") if no_gps else ("trajectory", "calibration")):
+            res.stages[name] = "skipped" if stages[name]().skipped else "done"
         # when the pixel map is rebuilt, the elements stage takes its frames from the same
         # decoding pass (the video is decoded once for both)
         shared = None

@@ -36,14 +36,7 @@ import numpy as np
 
 from ..core.geometry import parabola_peak_offset
 from ..core.progress import progress
-from ..pixelmap.registration import (
-    BevCamera,
-    RefineConfig,
-    ego_from_bev,
-    feather,
-    phase_correlate,
-    register_pair,
-)
+from ..pixelmap.registration import BevCamera, RefineConfig, ego_from_bev, feather, phase_correlate, register_pair
 
 __all__ = ["OdometryConfig", "PairMotion", "GroundOdometry", "frame_pairs", "gps_lag", "lag_warning", "measure_pairs", "quality_warnings",
            "read_runs", "run_starts", "scale_check", "scale_summary", "scale_warning", "speed_ratio"]

@@ -172,20 +172,19 @@ def _auto_focal(args, rest, cfg: CalibrationConfig) -> Calibration:
     plain = replace(cfg, focal_auto=False)
     video, size, trajectory = args
     W = int(size[0]) if size is not None else int(probe(video).width)
-    f0 = default_focal(W)
     rec = {"rounds": [], "range_px": [round(v * W / 1280.0, 1) for v in cfg.focal_range], "estimated": False,
            "clamped": False, "why": "no GPS trajectory to compare with" if trajectory is None else
            "a lanes file: no frames decoded for the scale check" if rest[0] is not None else None}
-    f = f0
+    f = None
     if rec["why"] is None:
         f, rec = _focal_rounds(args, rest, replace(plain, strict=False, motion=replace(cfg.motion, enabled=False)), W, rec)
-    final = _calibrate(*args, replace(plain, focal=f if rec["estimated"] else None), *rest)
-    method = {**final.method, "focal_source": "auto" if rec["estimated"] else "default_700_at_1280", "focal_auto": rec}
+    final = _calibrate(*args, replace(plain, focal=f), *rest)
+    method = {**final.method, "focal_source": "auto" if f is not None else "default_700_at_1280", "focal_auto": rec}
     return replace(final, method=method)
 
 
-def _focal_rounds(args, rest, probe_cfg: CalibrationConfig, W: int, rec: dict) -> tuple[float, dict]:
-    """The rounds of step 10 -> (the focal length, the record)."""
+def _focal_rounds(args, rest, probe_cfg: CalibrationConfig, W: int, rec: dict) -> tuple[float | None, dict]:
+    """The rounds of step 10 -> (the focal length, None without an estimate; the record)."""
     lo, hi = rec["range_px"]
     f, good = default_focal(W), None
     for _ in range(max(1, probe_cfg.focal_rounds)):
@@ -203,7 +202,7 @@ def _focal_rounds(args, rest, probe_cfg: CalibrationConfig, W: int, rec: dict) -
             break
         f = f_next
     if good is None:
-        return default_focal(W), {**rec, "why": "no scale check verdict: the default focal length is kept"}
+        return None, {**rec, "why": "no scale check verdict: the default focal length is kept"}
     return good, {**rec, "estimated": True, "clamped": good <= lo or good >= hi, "why": "ok"}
 
 

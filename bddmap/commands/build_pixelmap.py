@@ -12,7 +12,7 @@ from ..pipeline import PipelineConfig, process_clip
 from ..trajectory.stage import world_moved_warning
 from ..trajectory.visual import visual_summary
 from .common import (add_camera_options, add_force, add_no_gps, add_quiet, add_trajectory_options, camera_config, map_resolution,
-                     trajectory_config, usage_error)
+                     no_gps_focal_error, trajectory_config)
 
 HELP = "trajectory -> calibration -> IPM ground-plane pixel map (+ source-frame raster) -> pre-annotations"
 
@@ -34,8 +34,8 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    if args.no_gps and args.focal == "auto":
-        return usage_error("build-pixelmap", "CLIP.mov [options]", "--focal auto needs the GPS speed (give --focal PX with --no-gps)")
+    if (err := no_gps_focal_error("build-pixelmap", args)) is not None:
+        return err
     cfg = PipelineConfig(lanes_path=args.lanes, no_gps=args.no_gps)
     cfg = replace(cfg, pixelmap=replace(cfg.pixelmap, resolution=args.resolution, max_range=args.max_range,
                                                      refine=args.refine),

@@ -10,7 +10,8 @@ from ..calibration.stage import run_stage
 from ..core.errors import RejectedClip
 from ..ingest.stage import ingest
 from ..trajectory.stage import run_stage as run_trajectory
-from .common import add_camera_options, add_force, add_no_gps, add_quiet, add_trajectory_options, camera_config, trajectory_config, usage_error
+from .common import (add_camera_options, add_force, add_no_gps, add_quiet, add_trajectory_options, camera_config,
+                     no_gps_focal_error, trajectory_config)
 
 HELP = "estimate the camera of a clip (K, mount yaw/pitch, height) from its ego-lane lines on straight road"
 
@@ -29,8 +30,8 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    if args.no_gps and args.focal == "auto":
-        return usage_error("calibrate", "CLIP.mov [options]", "--focal auto needs the GPS speed (give --focal PX with --no-gps)")
+    if (err := no_gps_focal_error("calibrate", args)) is not None:
+        return err
     config = camera_config(args)
     ing = ingest(args.video, info=args.info, clip_dir=args.out, force=args.force, quiet=args.quiet, no_gps=args.no_gps)
     try:

@@ -75,6 +75,13 @@ def add_no_gps(p: argparse.ArgumentParser) -> None:
                         "has no place on Earth (geo_origin null: no GeoJSON export)")
 
 
+def no_gps_focal_error(command: str, args) -> int | None:
+    """The usage error of ``--no-gps --focal auto`` (nothing to estimate the focal length from), else None."""
+    if args.no_gps and args.focal == "auto":
+        return usage_error(command, "CLIP.mov [options]", "--focal auto needs the GPS speed (give --focal PX with --no-gps)")
+    return None
+
+
 def trajectory_config(args, base=None) -> TrajectoryConfig:
     """The ``TrajectoryConfig`` of ``add_trajectory_options``' arguments (on top of ``base``)."""
     return replace(base or TrajectoryConfig(), min_duration_s=args.min_duration, gps_lag_s=args.gps_lag)

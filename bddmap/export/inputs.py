@@ -41,14 +41,20 @@ def load_clip_annotation(clip: ClipDir, source: str = "auto") -> tuple[Annotatio
     return load_annotation(path), path.name
 
 
+def _check_gps_alike(ours, theirs, ann_name: str, path) -> None:
+    """``InputError`` (naming ``path``) when one of two geo origins is null and the other not: one file
+    was mapped with GPS, the other without, so their world frames are not the same."""
+    if (ours is None) != (theirs is None):
+        raise InputError(f"$.geo_origin: {'null' if ours is None else 'set'} but {'null' if theirs is None else 'set'} "
+                         f"in {ann_name}: not the same world frame", path)
+
+
 def check_same_clip(ann: Annotation, ann_name: str, pm: PixelmapInfo) -> None:
     """The pixel map must belong to the annotation's clip and world frame."""
     if pm.clip_id != ann.clip_id:
         raise InputError(f"$.clip_id: {pm.clip_id!r} but {ann_name} is of clip {ann.clip_id!r}", pm.meta_path)
     a, b = ann.geo_origin, pm.geo_origin
-    if (a is None) != (b is None):  # one mapped with GPS, the other without
-        raise InputError(f"$.geo_origin: {'null' if b is None else 'set'} but {'null' if a is None else 'set'} in "
-                         f"{ann_name}: not the same world frame", pm.meta_path)
+    _check_gps_alike(b, a, ann_name, pm.meta_path)
     if a is None:
         return
     for key in ("latitude", "longitude", "height"):
@@ -76,9 +82,7 @@ def load_poses(clip: ClipDir, ann: Annotation | None = None, ann_name: str = "th
     if ann is not None:
         if "clip_id" in d and d["clip_id"] != ann.clip_id:
             raise InputError(f"$.clip_id: {d['clip_id']!r} but {ann_name} is of clip {ann.clip_id!r}", path)
-        if (d.get("geo_origin") is None) != (ann.geo_origin is None):  # one mapped with GPS, the other without
-            raise InputError(f"$.geo_origin: {'null' if d.get('geo_origin') is None else 'set'} but "
-                             f"{'null' if ann.geo_origin is None else 'set'} in {ann_name}: not the same world frame", path)
+        _check_gps_alike(d.get("geo_origin"), ann.geo_origin, ann_name, path)
         if isinstance(d.get("geo_origin"), dict) and ann.geo_origin is not None:
             g = d["geo_origin"]
             for key in ("latitude", "longitude"):

@@ -265,8 +265,7 @@ def _pair_measure(samples: _Samples, visual: VisualConfig, hold: int):
     def measure(a, b, yaws):
         kb = pos[b]
         k0 = kb - kb % visual.background_every
-        samples.need(k0 + half)
-        samples.need(kb)
+        samples.need(max(kb, k0 + half))
         # nothing before the reference or the window is needed again (both only move on)
         odo.forget(before=idx[max(0, min(pos[a], k0 - half))])
         # standing still: judged over a held reference only (0.1 s of a creeping car look still too)
