@@ -12,6 +12,10 @@ digest), and ``DATASET/benchmark/results.json`` (the reference run's benchmark);
     bddmap/weights/MODEL_CARD.md            data, options, validation scores, date, limits
 
 ``bddmap benchmark DATASET`` without ``--frontend``/``--predictions``/``--checkpoint`` then uses them.
+
+``--card-only`` rewrites card.json and MODEL_CARD.md for the weights already in ``--out`` (read
+and verified, not re-saved: their files and digests stay) from ``DATASET/benchmark/results.json``,
+e.g. after the benchmark's ground truth changed; the card keeps the date the weights were made.
 """
 
 from __future__ import annotations
@@ -94,6 +98,15 @@ def _n(k, word: str) -> str:
     return f"{k} {word}{'' if k == 1 else 's'}"
 
 
+def raster_words(style: dict | None) -> str:
+    """The ground-truth raster rule in words (``RasterStyle.to_json()``; None: not recorded)."""
+    if style is None:  # checkpoints from before the rule was recorded were trained on the snapped rule
+        return "HDMapNet's drawing, vertices snapped to cells (`subpixel=False`, the default then)"
+    rule = ("exact bands, the same width at every angle (`subpixel=True`)" if style.get("subpixel")
+            else "HDMapNet's drawing, vertices snapped to cells (`subpixel=False`)")
+    return f"lines {style.get('thickness')} cells thick, {rule}"
+
+
 def card_markdown(facts: dict) -> str:
     fr, fu, b, d = facts["frontend"], facts["fusion"], facts["benchmark"], facts["data"]
     lines = [
@@ -135,8 +148,10 @@ def card_markdown(facts: dict) -> str:
         "## Scores",
         f"- Validation mIoU at the kept epoch: frontend (per frame, its bev grid) {_pct(fr['meta'].get('val_miou'))}; "
         f"fusion (clip planes) {_pct(fu['meta'].get('val_miou'))}.",
+        f"- Ground truth they were trained on: {raster_words(fu['meta'].get('raster_style'))}.",
         f"- The reference benchmark (`bddmap benchmark --register`, {_n(b['scenes'], 'validation scene')}, scene-level All "
-        "mIoU, %):",
+        f"mIoU, %; ground truth {raster_words(b.get('raster_style'))}"
+        + (f", scored on {b['scored']}" if b.get("scored") and b["scored"] != facts["date"] else "") + "):",
         "",
         "| pose noise | " + " | ".join(b["methods"]) + " |",
         "|---|" + "---|" * len(b["methods"]),
@@ -168,27 +183,38 @@ def main() -> int:
     ap.add_argument("dataset", type=Path, help="the reference run's dataset folder (runs/synth/dataset)")
     ap.add_argument("--frontend-minutes", type=float, default=12.0, help="the run's frontend budget (for the card)")
     ap.add_argument("--out", type=Path, default=FOLDER, help=f"where to write (default {FOLDER})")
+    ap.add_argument("--card-only", action="store_true",
+                    help="only rewrite the card of the weights in --out from DATASET/benchmark/results.json")
     a = ap.parse_args()
     ck = a.dataset / "checkpoints"
     results = json.loads((a.dataset / "benchmark" / "results.json").read_text())
-    front, fmeta = load_frontend(ck / "frontend.pt")
-    fusion, umeta = load_fusion(ck / "fusion.pt")
-    a.out.mkdir(parents=True, exist_ok=True)
-    save_frontend(a.out / "frontend.pt", front, _clean(fmeta))
-    save_checkpoint(a.out / "fusion.pt", fusion, _clean(umeta))
-    load_frontend(a.out / "frontend.pt")  # read back, verified
-    load_fusion(a.out / "fusion.pt")
+    today = _dt.date.today().isoformat()
+    if a.card_only:
+        front, fmeta = load_frontend(a.out / "frontend.pt")  # verified, left as they are
+        fusion, umeta = load_fusion(a.out / "fusion.pt")
+        made = json.loads((a.out / "card.json").read_text())["date"]
+    else:
+        front, fmeta = load_frontend(ck / "frontend.pt")
+        fusion, umeta = load_fusion(ck / "fusion.pt")
+        a.out.mkdir(parents=True, exist_ok=True)
+        save_frontend(a.out / "frontend.pt", front, _clean(fmeta))
+        save_checkpoint(a.out / "fusion.pt", fusion, _clean(umeta))
+        load_frontend(a.out / "frontend.pt")  # read back, verified
+        load_fusion(a.out / "fusion.pt")
+        made = today
     columns, scene_all = _scene_table(results)
+    grids = results["config"].get("bev_grids") or [{}]
     facts = {
         "format": "bddmap.weights/1",
-        "date": _dt.date.today().isoformat(),
+        "date": made,
         "bddmap_version": __version__,
         "trained_on": "synthetic reference run",
         "frontend_minutes": a.frontend_minutes,
         "data": data_facts(a.dataset),
         "frontend": {"config": front.cfg.to_dict(), "meta": _clean(fmeta), "parameters": n_parameters(front)},
         "fusion": {"config": fusion.cfg.to_dict(), "meta": _clean(umeta), "parameters": n_parameters(fusion)},
-        "benchmark": {"scenes": len(results["config"]["scene_ids"]), "methods": columns, "scene_all": scene_all},
+        "benchmark": {"scenes": len(results["config"]["scene_ids"]), "methods": columns, "scene_all": scene_all,
+                      "raster_style": grids[0].get("raster_style"), "scored": today},
         "sha256": {n: _sha(a.out / n) for n in ("frontend.pt", "fusion.pt")},
     }
     (a.out / "card.json").write_text(json.dumps(facts, indent=1) + "\n")

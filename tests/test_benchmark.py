@@ -469,10 +469,10 @@ def _set_resolution(path: Path, resolution: float) -> None:
 def test_results_md_states_the_bev_grid(noisy_run):
     out, res = noisy_run
     assert res["config"]["bev_grids"][0]["bev_grid"] == {"rows": 40, "cols": 40, "resolution": 0.25, "x_min": 0.0}
-    assert res["config"]["bev_grids"][0]["raster_style"]["subpixel"] is False  # HDMapNet's snapped vertices
+    assert res["config"]["bev_grids"][0]["raster_style"]["subpixel"] is True  # exact isotropic bands
     md = (out / "results.md").read_text()
     assert "bev grid 40 x 40 cells @ 0.25 m, x_min 0 m; ground truth lines 3 cells thick" in md
-    assert "vertices snapped to cells" in md
+    assert "exact bands, the same width at every angle" in md
 
 
 def test_scenes_of_different_bev_grids_are_refused(tmp_path, capsys):

@@ -15,7 +15,7 @@ from bddmap.export import labelme as lm
 from bddmap.export.nuscenes import LAYERS, NuscenesConfig, road_area, to_nuscenes
 from bddmap.core.geometry import GeoOrigin, PixelmapGrid, transform_points
 from bddmap.core.io import write_image, write_json
-from bddmap.core.rasterize import bev_masks, scene_masks, unpack_masks
+from bddmap.core.rasterize import RasterStyle, bev_masks, scene_masks, unpack_masks
 
 GEO = GeoOrigin(40.7, -74.0, 0.0)
 
@@ -254,7 +254,7 @@ def test_masks_export(tmp_path, capsys):
     d = tmp_path / "o" / "clipA"
     meta = json.loads((d / "masks.json").read_text())
     assert meta["channels"] == ["background", "divider", "ped_crossing", "boundary"]
-    assert meta["style"] == {"thickness": 5, "ped_crossing": "outline", "labels": "onehot", "subpixel": False}
+    assert meta["style"] == {"thickness": 5, "ped_crossing": "outline", "labels": "onehot", "subpixel": True}
     sc = np.load(d / "scene_masks.npz")
     H, W = meta["scene"]["height"], meta["scene"]["width"]
     scene = unpack_masks(sc["masks"], W)
@@ -262,6 +262,13 @@ def test_masks_export(tmp_path, capsys):
     sgrid = PixelmapGrid(meta["scene"]["world_from_grid"][0][2], meta["scene"]["world_from_grid"][1][2], 0.15, W, H)
     assert np.array_equal(scene, scene_masks(ann, sgrid))
     assert sc["visibility"].shape == (H, W) and sc["visibility"].max() > 0
+    # --snapped: HDMapNet's own drawing (vertices cast to cells), recorded in masks.json
+    code, _, _ = run_cli(["export", clip, "--format", "masks", "--out", tmp_path / "s", "--snapped", "-q"], capsys)
+    assert code == 0
+    snapped = json.loads((tmp_path / "s" / "clipA" / "masks.json").read_text())
+    assert snapped["style"]["subpixel"] is False
+    hd = unpack_masks(np.load(tmp_path / "s" / "clipA" / "scene_masks.npz")["masks"], W)
+    assert np.array_equal(hd, scene_masks(ann, sgrid, RasterStyle(subpixel=False))) and not np.array_equal(hd, scene)
     fr = np.load(d / "frames.npz")
     assert fr["masks"].shape == (14, 4, 200, 25) and fr["frame_index"].tolist() == list(range(0, 40, 3))
     frames = unpack_masks(fr["masks"], 200)

@@ -252,7 +252,8 @@ def test_devkit_masks_match_ours(devkit, exported, res):
     s = 1.0 / res
     lines_grid = np.array([[s, 0, (off[0] - xmin) * s - 0.5], [0, s, (off[1] - ymin) * s - 0.5], [0, 0, 1]])
     poly_grid = lines_grid + np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
-    devkit_style = RasterStyle(thickness=2, labels="multilabel", ped_crossing="filled")  # mask_for_lines: thickness 2
+    # the devkit's mask_for_lines: thickness 2, vertices cast to int (our snapped rule)
+    devkit_style = RasterStyle(thickness=2, labels="multilabel", ped_crossing="filled", subpixel=False)
     # the same geometry the JSON carries (densified to 1 m vertices; the shape is unchanged)
     dense = [Element(e.id, e.cls, shapely.segmentize(e.geometry, 1.0)) for e in ann.elements]
     ours_lines = rasterize(dense, lines_grid, canvas, devkit_style)

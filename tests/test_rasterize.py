@@ -14,6 +14,7 @@ from bddmap.core.rasterize import (
     bev_masks_batch,
     footprint_mask,
     pack_masks,
+    painted_width,
     rasterize,
     scene_grid,
     scene_masks,
@@ -200,10 +201,9 @@ def test_index_onehot_and_packing_round_trip():
 
 
 def test_subcell_vertices_follow_the_line():
-    """With ``subpixel=True`` vertices keep 1/16 of a cell: the painted band follows a slanted line
-    across its cells; the default (``subpixel=False``, HDMapNet's) snaps each end to a cell centre and
-    tilts the band."""
-    assert RasterStyle().subpixel is False
+    """The default (``subpixel=True``) paints the band where the line lies inside its cells; HDMapNet's
+    drawing (``subpixel=False``) snaps each end to a cell centre and tilts the band."""
+    assert RasterStyle().subpixel is True
     ann = ann_of(("divider", LineString([(0.0, 10.4), (39.0, 12.6)])))
     true_v = 10.4 + np.arange(40) * 2.2 / 39
     dev = {}
@@ -212,3 +212,53 @@ def test_subcell_vertices_follow_the_line():
         centre = (m * np.arange(24)[:, None]).sum(0) / m.sum(0)  # the band's middle row, per column
         dev[sub] = np.abs(centre - true_v)[2:-2]  # away from the round caps
     assert dev[True].mean() < 0.8 * dev[False].mean() and dev[True].max() < dev[False].max(), dev
+
+
+def _mean_width(thickness: int, angle_deg: float, subpixel: bool, n: int = 30) -> float:
+    """Painted cells per unit length of 60-cell lines at ``angle_deg`` and random sub-cell offsets
+    (the two round caps' area taken off)."""
+    rng = np.random.default_rng(int(angle_deg * 10) + thickness)
+    style = RasterStyle(thickness=thickness, subpixel=subpixel, labels="multilabel")
+    a = np.deg2rad(angle_deg)
+    d = np.array([np.cos(a), np.sin(a)])
+    w = painted_width(thickness)
+    widths = []
+    for _ in range(n):
+        c = np.array([50.0, 50.0]) + rng.uniform(-1, 1, 2)
+        m = rasterize([Element("e", "divider", LineString([c - 30 * d, c + 30 * d]))], np.eye(3), (100, 100), style)[1]
+        widths.append((m.sum() - np.pi * (w / 2) ** 2) / 60.0)
+    return float(np.mean(widths))
+
+
+def test_bands_are_isotropic():
+    """Every angle and offset paints OpenCV's axis-aligned width (3 cells for thickness 2, 7 for 5);
+    HDMapNet's snapped cv2.polylines paints 2-cell lines narrower at 22.5 degrees and wider at 45."""
+    assert [painted_width(t) for t in (1, 2, 3, 4, 5, 9)] == [1, 3, 5, 5, 7, 11]
+    for t in (2, 5):
+        for angle in (0.0, 7.0, 22.5, 45.0):
+            assert abs(_mean_width(t, angle, True) - painted_width(t)) < 0.2, (t, angle)
+    assert _mean_width(2, 22.5, False) < 2.75 and _mean_width(2, 45.0, False) > 3.25
+
+
+def test_bands_across_cell_centres_match_hdmapnet():
+    """A line along a row of cell centres: the same cells across it as OpenCV paints (away from its ends)."""
+    ann = ann_of(("divider", LineString([(2.0, 10.0), (37.0, 10.0)])))
+    for t in (1, 2, 3, 5):
+        a, b = (rasterize(ann, np.eye(3), (24, 40), RasterStyle(thickness=t, subpixel=s, labels="multilabel"))[1]
+                for s in (True, False))
+        assert np.array_equal(a[:, 8:32], b[:, 8:32]) and a[:, 20].sum() == painted_width(t), t
+
+
+def test_filled_and_overlapping_shapes():
+    """Filled polygons: exactly the cells whose centre is inside (holes empty); overlapping lines add up
+    (nonzero winding), they do not cancel."""
+    ring = Polygon([(2.2, 2.2), (17.8, 2.2), (17.8, 11.8), (2.2, 11.8)], [[(6.5, 5.5), (13.5, 5.5), (13.5, 8.5), (6.5, 8.5)]])
+    filled = RasterStyle(ped_crossing="filled", labels="multilabel")
+    m = rasterize(ann_of(("ped_crossing", ring)), np.eye(3), (14, 20), filled)[2]
+    vv, uu = np.mgrid[0:14, 0:20]
+    inside = (uu > 2.2) & (uu < 17.8) & (vv > 2.2) & (vv < 11.8) & ~((uu > 6.5) & (uu < 13.5) & (vv > 5.5) & (vv < 8.5))
+    assert np.array_equal(m.astype(bool), inside)
+    cross = ann_of(("divider", LineString([(0, 7), (19, 7)])), ("divider", LineString([(10, 0), (10, 13)])),
+                   ("divider", LineString([(0, 7.2), (19, 7.2)])))
+    m = rasterize(cross, np.eye(3), (14, 20), RasterStyle(thickness=2, labels="multilabel"))[1]
+    assert m[6:9, :].all() and m[:, 9:12].all() and m.sum() == 20 * 3 + 14 * 3 - 9

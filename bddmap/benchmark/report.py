@@ -44,9 +44,10 @@ def _grid_lines(cfg: dict) -> list[str]:
     out = []
     for e in cfg.get("bev_grids") or []:
         st = e.get("raster_style") or {}
-        vert = "vertices at 1/16 cell" if st.get("subpixel", False) else "vertices snapped to cells"
+        rule = ("exact bands, the same width at every angle" if st.get("subpixel", False)
+                else "HDMapNet's drawing, vertices snapped to cells")
         out.append(f"bev grid {grid_text(e['bev_grid'])}; ground truth lines {st.get('thickness')} cells thick "
-                   f"(OpenCV), {vert}.")
+                   f"(OpenCV's thickness), {rule}.")
     return out
 
 

@@ -32,6 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="crossings as outline (default), two longest edges, or filled")
     g.add_argument("--labels", choices=("onehot", "multilabel"), default="onehot",
                    help="onehot = HDMapNet overlap filter (default); multilabel = classes drawn independently")
+    g.add_argument("--snapped", action="store_true",
+                   help="HDMapNet's own drawing: vertices snapped to cells, cv2.polylines (default: exact bands)")
     g.add_argument("--scene-resolution", type=map_resolution, default=0.15, help="m per scene cell (default 0.15)")
     g.add_argument("--frame-step", type=positive_int, default=1, help="per-frame masks of every n-th frame")
     add_quiet(p)
@@ -41,7 +43,8 @@ def run(args) -> int:
     opts = ExportOptions(
         source=args.source,
         nuscenes=NuscenesConfig(map_name=args.nuscenes_map),
-        style=RasterStyle(thickness=args.thickness, ped_crossing=args.ped_crossing, labels=args.labels),
+        style=RasterStyle(thickness=args.thickness, ped_crossing=args.ped_crossing, labels=args.labels,
+                          subpixel=not args.snapped),
         bev=BevGrid(),
         scene_resolution=args.scene_resolution,
         frame_step=args.frame_step,

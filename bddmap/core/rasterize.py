@@ -16,19 +16,22 @@ Convention:
 HDMapNet conventions (``Tsinghua-MARS-Lab/HDMapNet``, ``data/rasterize.py`` and
 ``data/dataset.py``; their nuScenes setting is 0.15 m cells, ``thickness=5``):
 
-* every element is drawn as a polyline with ``cv2.polylines`` (``LINE_8``) and
-  ``thickness=5`` (HDMapNet's default, nominally 0.75 m at 0.15 m).  Note that
-  OpenCV paints ``thickness`` 5 as 7 cells across a straight line (1 -> 1,
-  2 -> 3, 3 -> 5, 5 -> 7, 9 -> 11): we pass the same number HDMapNet passes, so
-  the masks are HDMapNet's, about 1.05 m wide at 0.15 m;
-* vertices are snapped to whole cells like HDMapNet's ``np.int32`` cast (the
-  default, ``subpixel=False``: it lowers what a perfect 0.15 m map averaged to
-  0.3 m can score against the 0.3 m truth); ``subpixel=True`` keeps 1/16 of a
-  cell (OpenCV's fixed-point ``shift=4`` of ``cv2.polylines`` /
-  ``cv2.fillPoly``), so a line is painted where it lies inside its cells and
-  the average ceiling rises, but OpenCV's 2-cell lines then come out narrower
-  on diagonals (``scripts/bench_raster_ceiling.py``, ``docs/measurements.md``):
-  not the default until the width is made isotropic;
+* every element is drawn as a line of HDMapNet's ``thickness=5`` (nominally
+  0.75 m at 0.15 m).  Widths are OpenCV's: ``cv2.polylines`` paints
+  ``thickness`` t as ``painted_width(t)`` cells across an axis-aligned line
+  (1 -> 1, 2 -> 3, 3 -> 5, 4 -> 5, 5 -> 7, 9 -> 11): we pass the number HDMapNet
+  passes, so the lines are HDMapNet's, about 1.05 m wide at 0.15 m;
+* ``subpixel=True`` (the default) paints each line as the band of that width at
+  its exact place: the cells whose centre lies within ``painted_width(t) / 2``
+  of the line (a shapely buffer with round caps and joins, filled by an exact
+  centre-inside scanline, nonzero winding), the same width at every angle and
+  sub-cell offset; filled polygons are filled by the same rule.  Across a
+  line along cell centres this paints HDMapNet's cells.  ``subpixel=False`` is
+  HDMapNet's own drawing: vertices snapped to whole cells (their ``np.int32``
+  cast) and ``cv2.polylines`` (``LINE_8``), which tilts bands between snapped
+  ends and lowers what a perfect 0.15 m map averaged to 0.3 m can score
+  against the 0.3 m truth (``scripts/bench_raster_ceiling.py``,
+  ``docs/measurements.md``); use it to reproduce HDMapNet's masks bit for bit;
 * a pedestrian crossing is drawn as lines, not as an area: ``"outline"`` (the
   default) draws its whole boundary ring (HDMapNet's ``ped_geoms_to_vectors``,
   MapTR); ``"edges"`` draws only the two longest edges (HDMapNet's released
@@ -77,6 +80,7 @@ __all__ = [
     "footprint_mask",
     "grid_from_world_bev",
     "pack_masks",
+    "painted_width",
     "rasterize",
     "scene_grid",
     "scene_masks",
@@ -89,7 +93,7 @@ __all__ = [
 #: Mask channels, in order (HDMapNet layout).
 CHANNELS = ("background",) + CLASSES
 
-_SHIFT = 4  # fractional bits for subpixel drawing
+_SHIFT = 4  # fractional bits of the footprint polygons (cv2.fillPoly)
 
 
 @dataclass(frozen=True)
@@ -99,7 +103,7 @@ class RasterStyle:
     thickness: int = 5  # line width in cells of the target grid (HDMapNet: 5 at 0.15 m = 0.75 m)
     ped_crossing: str = "outline"  # "outline" (boundary ring) | "edges" (two longest edges) | "filled"
     labels: str = "onehot"  # "onehot" (HDMapNet overlap_filter) | "multilabel"
-    subpixel: bool = False  # False: snapped to cell centres (HDMapNet, the default); True: 1/16-cell vertices
+    subpixel: bool = True  # True: exact isotropic bands (the default); False: HDMapNet's snapped cv2.polylines
 
     def __post_init__(self):
         if int(self.thickness) != self.thickness or self.thickness < 1:
@@ -173,31 +177,73 @@ def _split_coords(parts: np.ndarray) -> list[np.ndarray]:
     return np.split(coords, cuts)
 
 
-def _quantize(pts: np.ndarray, subpixel: bool) -> np.ndarray:
-    if subpixel:
-        return np.round(pts * (1 << _SHIFT)).astype(np.int32)
-    # nearest cell centre (HDMapNet's int32 cast); ties (x.5, common for synthetic
-    # axis-aligned lines) go up consistently even after float noise from clipping
+def _snap(pts: np.ndarray) -> np.ndarray:
+    """Nearest cell centre (HDMapNet's int32 cast); ties (x.5, common for synthetic axis-aligned
+    lines) go up consistently even after float noise from clipping."""
     return np.floor(pts + (0.5 + 1e-6)).astype(np.int32)
+
+
+def painted_width(thickness: int) -> int:
+    """Cells ``cv2.polylines`` paints across an axis-aligned line of ``thickness`` (1, 3, 5, 5, 7, ...)."""
+    t = int(thickness)
+    return 1 if t <= 1 else 2 * ((t + 1) // 2) + 1
+
+
+def _scanfill(shape, polys) -> np.ndarray:
+    """``(rows, cols)`` bool: cells whose centre ``(u, v)`` lies inside the union of ``polys``.
+
+    An exact scanline fill (nonzero winding over consistently oriented rings, so
+    overlapping polygons add and holes stay empty), half-open on both axes: a
+    centre on an edge of larger ``u`` or ``v`` is inside, on one of smaller
+    ``u`` or ``v`` outside (ties go up, like the snapped rule's rounding).
+    """
+    rows, cols = int(shape[0]), int(shape[1])
+    polys = [p for p in polys if shapely.get_type_id(p) == 3 and not p.is_empty]
+    if not polys:
+        return np.zeros((rows, cols), bool)
+    rings = shapely.get_rings(shapely.orient_polygons(np.asarray(polys, dtype=object)))
+    xy, ring = shapely.get_coordinates(rings, return_index=True)
+    same = ring[1:] == ring[:-1]  # consecutive vertices of one ring are an edge (rings are closed)
+    p0, p1 = xy[:-1][same], xy[1:][same]
+    dy = p1[:, 1] - p0[:, 1]
+    p0, p1, dy = p0[dy != 0], p1[dy != 0], dy[dy != 0]
+    lo = np.maximum(np.floor(np.minimum(p0[:, 1], p1[:, 1])) + 1, 0).astype(np.int64)
+    hi = np.minimum(np.floor(np.maximum(p0[:, 1], p1[:, 1])) + 1, rows).astype(np.int64)  # rows lo <= v < hi
+    n = np.maximum(hi - lo, 0)
+    if not n.any():
+        return np.zeros((rows, cols), bool)
+    e = np.repeat(np.arange(len(n)), n)
+    v = lo[e] + (np.arange(len(e)) - np.repeat(np.cumsum(n) - n, n))
+    x = p0[e, 0] + (v - p0[e, 1]) * (p1[e, 0] - p0[e, 0]) / dy[e]
+    u = np.clip(np.floor(x) + 1, 0, cols).astype(np.int64)  # the winding changes from this cell on
+    diff = np.bincount(v * (cols + 1) + u, weights=np.sign(dy[e]), minlength=rows * (cols + 1))
+    winding = np.cumsum(diff.reshape(rows, cols + 1), axis=1)[:, :cols]
+    return np.abs(winding) > 0.5
 
 
 def _draw(shape, line_parts, fill_parts, thickness: int, subpixel: bool, fill_margin: int = 0) -> np.ndarray:
     """One binary channel: polylines of ``thickness`` and filled polygons (+ an outline of
     ``fill_margin`` px, used for the overlap filter)."""
-    img = np.zeros(shape, np.uint8)
-    shift = _SHIFT if subpixel else 0
     lines = [p for p in line_parts if shapely.get_type_id(p) in (1, 2)]  # LineString, LinearRing
-    pts = [_quantize(c, subpixel) for c in _split_coords(np.asarray(lines, dtype=object)) if len(c) >= 2]
+    if subpixel:
+        polys = list(shapely.buffer(np.asarray(lines, dtype=object), painted_width(thickness) / 2.0, quad_segs=8))
+        fills = [p for p in fill_parts if shapely.get_type_id(p) == 3]
+        if fill_margin and fills:
+            fills = list(shapely.buffer(np.asarray(fills, dtype=object), painted_width(fill_margin) / 2.0, quad_segs=8))
+        polys = [q for g in polys + fills for q in shapely.get_parts(g)]
+        return _scanfill(shape, polys).astype(np.uint8)
+    img = np.zeros(shape, np.uint8)
+    pts = [_snap(c) for c in _split_coords(np.asarray(lines, dtype=object)) if len(c) >= 2]
     if pts:
-        cv2.polylines(img, pts, False, 1, thickness=int(thickness), lineType=cv2.LINE_8, shift=shift)
+        cv2.polylines(img, pts, False, 1, thickness=int(thickness), lineType=cv2.LINE_8)
     for poly in fill_parts:
         if shapely.get_type_id(poly) != 3:
             continue
-        rings = [_quantize(np.asarray(poly.exterior.coords)[:-1], subpixel)]
-        rings += [_quantize(np.asarray(r.coords)[:-1], subpixel) for r in poly.interiors]
-        cv2.fillPoly(img, rings, 1, lineType=cv2.LINE_8, shift=shift)  # even-odd: holes stay empty
+        rings = [_snap(np.asarray(poly.exterior.coords)[:-1])]
+        rings += [_snap(np.asarray(r.coords)[:-1]) for r in poly.interiors]
+        cv2.fillPoly(img, rings, 1, lineType=cv2.LINE_8)  # even-odd: holes stay empty
         if fill_margin:
-            cv2.polylines(img, rings, True, 1, thickness=int(fill_margin), lineType=cv2.LINE_8, shift=shift)
+            cv2.polylines(img, rings, True, 1, thickness=int(fill_margin), lineType=cv2.LINE_8)
     return img
 
 

@@ -47,7 +47,7 @@ from .bev_sources import PredictionsData, fusion_bev_source, predictions_dir
 from .checkpoint import FORMAT as FUSION_FORMAT
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import ABLATIONS, NemoConfig, ablation as apply_ablation, preset as nemo_preset
-from .data import ClipDataset, FrameDataset, IpmSpec, NemoData, collate_clips, plane_cells
+from .data import ClipDataset, FrameDataset, IpmSpec, NemoData, collate_clips, plane_cells, raster_style
 from .device import DeviceLoader, autocast, to_device
 from .frontend import FORMAT as FRONTEND_FORMAT
 from .frontend import FrontendConfig, IpmFrontend, frontend_preset, n_parameters, save_frontend
@@ -252,7 +252,8 @@ def train_frontend(dataset, out=None, preset: str = "cpu", cfg: FrontendConfig |
     what = f"frontend {cfg.name} ({cfg.preset}, {g.rows}x{g.cols} @ {g.resolution} m, {n_parameters(net) / 1e3:.0f} k params)"
     meta_base = {"stage": "frontend", "dataset": str(data.root), "seed": seed, "train_scenes": len(train_ids),
                  "val_scenes": len(val_ids), "train_frames": len(train_ds), "lr": lr, "weight_decay": weight_decay,
-                 "batch_size": batch_size, "augment": bool(augment)}
+                 "batch_size": batch_size, "augment": bool(augment),
+                 "raster_style": raster_style(g.resolution).to_json()}  # the truth it learned
 
     def loss_of(b):
         if augment:
@@ -368,7 +369,8 @@ def train_fusion(dataset, frontend, out=None, preset: str = "cpu", ablation: str
                  "plane": P, "frontend": finfo, "train_scenes": len(train_ids), "val_scenes": len(val_ids),
                  "train_clips": len(train_ds), "T": data.T, "D": data.D, "lr": lr, "weight_decay": weight_decay,
                  "batch_size": batch_size, "class_weight": None if weight is None else weight.tolist(),
-                 "pose_noise": float(pose_noise), "lovasz": float(lovasz)}
+                 "pose_noise": float(pose_noise), "lovasz": float(lovasz),
+                 "raster_style": raster_style(grid.resolution).to_json()}  # the truth it learned
 
     def loss_of(item):
         batch, plane_spec = item
