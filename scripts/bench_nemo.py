@@ -18,6 +18,9 @@ backward + Adam on B = 2 clips of T = 4 frames) for the paper's geometry
 128 x 128 plane), with training's CPU kernels (``bddmap.nemo.fusion.FAST_TRAINING``:
 the unrolled LSTM, channels-last convolutions) and with the reference ones
 (``nn.LSTM``, contiguous convolutions), alternating, and prints the speed-up.
+``nemo-cpu-before`` is the ``cpu`` preset as inference ran before its two speed-ups (the
+per-cell network on all cells of a frame at once, ``HomoGridFusion.CELL_CHUNK`` unlimited;
+LSA by ``F.unfold``), timed beside ``nemo-cpu`` for the ratio.
 
     .venv/bin/python scripts/bench_nemo.py [--frames N] [--json OUT] [--no-train | --train-only]
 """
@@ -42,10 +45,20 @@ import torch  # noqa: E402
 from bddmap.core.geometry import BevGrid  # noqa: E402
 from bddmap.nemo import Maxpool, NeMO, Overwrite, preset  # noqa: E402
 from bddmap.nemo import fusion  # noqa: E402
+from bddmap.nemo.lsa import LocalSpatialAttention  # noqa: E402
 
 GRID = BevGrid()  # 200 x 200 at 0.15 m
+def _before() -> NeMO:
+    """NeMO ``cpu`` as inference ran before: the per-cell network on all cells of a frame at once and
+    LSA's neighbourhood materialised by ``F.unfold`` (``LocalSpatialAttention.forward_unfold``)."""
+    fusion.HomoGridFusion.CELL_CHUNK = 1 << 62
+    LocalSpatialAttention.forward = LocalSpatialAttention.forward_unfold
+    return NeMO(preset("cpu"))
+
+
 FUSERS = {
     "nemo-cpu": lambda: NeMO(preset("cpu")),
+    "nemo-cpu-before": _before,
     "nemo-paper": lambda: NeMO(preset("paper")),
     "overwrite": Overwrite,
     "maxpool": Maxpool,
@@ -175,6 +188,11 @@ def main() -> None:
             print(f"{name:<11} ratio 4096/512: median wall {ratio:.3f}, min wall {r['ratio_min']:.3f}, "
                   f"median cpu {r['ratio_cpu']:.3f} (target <= 1.15); peak RSS {r['peak_rss_mib']:.0f} MiB with both maps, "
                   f"Python peak {r['py_peak_mib']:.1f} MiB", flush=True)  # fmt: skip
+        by = {r["fuser"]: r for r in results}
+        if "nemo-cpu" in by and "nemo-cpu-before" in by:
+            w = [by[k]["sizes"][c]["median_wall_s"] for k in ("nemo-cpu-before", "nemo-cpu") for c in ("512", "4096")]
+            print(f"nemo-cpu against nemo-cpu-before (all cells at once, LSA by F.unfold): {w[0] / w[2]:.2f}x faster "
+                  f"on the 512 map, {w[1] / w[3]:.2f}x on the 4096 map (median wall)", flush=True)
     if not a.no_train:
         for args in (["200", "0.15", "256"], ["100", "0.3", "128"]):
             best = {}

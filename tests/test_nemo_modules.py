@@ -50,6 +50,20 @@ def test_lsa_query_depends_on_position():
     assert not torch.allclose(y[0, :, 4, 4], y[0, :, 1, 7])
 
 
+@pytest.mark.parametrize("kernel,pos", [(3, "sine"), (5, "learned")])
+def test_lsa_shifted_views_match_unfold(kernel, pos):
+    torch.manual_seed(0)
+    m = LocalSpatialAttention(4, dim=8, heads=2, kernel=kernel, pos=pos)
+    for p in m.parameters():
+        torch.nn.init.normal_(p, std=0.5)
+    x = torch.rand(2, 4, 11, 13, requires_grad=True)
+    a, b = m(x), m.forward_unfold(x)
+    assert (a - x).abs().max() > 0.1 and torch.allclose(a, b, atol=1e-5)
+    ga = torch.autograd.grad(a.square().sum(), [x, m.rel_k, m.rel_v])
+    gb = torch.autograd.grad(b.square().sum(), [x, m.rel_k, m.rel_v])
+    assert all(torch.allclose(u, v, atol=1e-4) for u, v in zip(ga, gb))
+
+
 def test_lsa_gradcheck():
     torch.manual_seed(0)
     m = LocalSpatialAttention(2, dim=4, heads=2, kernel=3).double()
@@ -82,6 +96,28 @@ def test_fusion_shapes_and_cell_subset(mode):
     assert not sub[~cells].any()
 
 
+def test_fusion_in_cell_chunks_is_the_same(monkeypatch):
+    """Without autograd the per-cell BiLSTMs run in chunks of CELL_CHUNK cells: the same values as all at
+    once (cells are independent), with and without a cell subset, and with gradients nothing is chunked."""
+    torch.manual_seed(0)
+    f = HomoGridFusion(preset("cpu")).eval()
+    for p in f.parameters():  # the prior's zero-initialised last layer would make every output equal
+        torch.nn.init.normal_(p, std=0.3)
+    seq = torch.rand(1, 2, 5, 40, 50)
+    cells = torch.rand(1, 40, 50) > 0.3
+    with torch.no_grad():
+        whole, whole_sub = f(seq), f(seq, cells)
+    monkeypatch.setattr(HomoGridFusion, "CELL_CHUNK", 97)  # 2000 cells: 21 chunks, the last one short
+    with torch.no_grad():
+        chunked, chunked_sub = f(seq), f(seq, cells)
+    assert whole.abs().max() > 0.1
+    assert torch.allclose(chunked, whole, atol=1e-6) and torch.allclose(chunked_sub, whole_sub, atol=1e-6)
+    calls = []
+    monkeypatch.setattr(f.block1, "forward", lambda x, _f=f.block1.forward: calls.append(len(x)) or _f(x))
+    f(seq.requires_grad_())
+    assert calls == [2000]
+
+
 @pytest.mark.parametrize("mode,halo", [("conv2d", 5), ("conv1d", 0), ("none", 0)])
 def test_fusion_halo_is_receptive_field(mode, halo):
     torch.manual_seed(0)
@@ -102,6 +138,11 @@ def test_fast_maxpool_matches_maxpool2d():
     x = torch.randn(2, 3, 9, 11)
     with torch.no_grad():
         assert torch.equal(fusion.MaxPool3x3()(x), torch.nn.MaxPool2d(3, 1, 1)(x))
+        cl = x.contiguous(memory_format=torch.channels_last)
+        y = fusion.MaxPool3x3()(cl)
+        assert torch.equal(y, torch.nn.MaxPool2d(3, 1, 1)(x)) and torch.equal(cl, x)  # the input is left as it was
+        assert y.is_contiguous(memory_format=torch.channels_last)
+        assert torch.equal(fusion.MaxPool3x3()(x[..., :1, :1]), x[..., :1, :1])  # a 1 x 1 grid
     xg = x.clone().requires_grad_()
     y = fusion.MaxPool3x3()(xg)
     y.sum().backward()

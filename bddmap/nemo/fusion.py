@@ -75,17 +75,24 @@ class GaussianSmoother(nn.Module):
 class MaxPool3x3(nn.Module):
     """``nn.MaxPool2d(3, stride=1, padding=1)`` with a fast inference path.
 
-    Without autograd it takes the maximum of shifted views (about 10x faster
-    than ``max_pool2d`` on CPU, identical values); with autograd it calls
+    Without autograd it takes the maximum of shifted views, in place (about
+    10x faster than ``max_pool2d`` on contiguous CPU tensors and 1.6x on
+    channels-last ones, identical values); with autograd it calls
     ``F.max_pool2d``, whose backward is the faster one.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if torch.is_grad_enabled() and x.requires_grad:
             return F.max_pool2d(x, 3, 1, 1)
-        p = F.pad(x, (1, 1, 1, 1), value=float("-inf"))
-        h = torch.maximum(torch.maximum(p[..., :, :-2], p[..., :, 1:-1]), p[..., :, 2:])
-        return torch.maximum(torch.maximum(h[..., :-2, :], h[..., 1:-1, :]), h[..., 2:, :])
+        # separable, in place: each cell takes the larger of itself and its neighbours that exist
+        # (the padding of max_pool2d never wins), first along rows, then along columns
+        h = x.clone()
+        torch.maximum(h[..., :, 1:], x[..., :, :-1], out=h[..., :, 1:])
+        torch.maximum(h[..., :, :-1], x[..., :, 1:], out=h[..., :, :-1])
+        out = h.clone()
+        torch.maximum(out[..., 1:, :], h[..., :-1, :], out=out[..., 1:, :])
+        torch.maximum(out[..., :-1, :], h[..., 1:, :], out=out[..., :-1, :])
+        return out
 
 
 def bilstm_unrolled(lstm: nn.LSTM, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -192,12 +199,23 @@ class HomoGridFusion(nn.Module):
         Cf = x.shape[1]
         x = x.reshape(B, S, Cf, H, W).permute(0, 3, 4, 1, 2).reshape(B * H * W, S, Cf)  # cells are the batch
         if cells is None:
-            y = self.block2(torch.relu(self.block1(x)))  # (B*H*W, nc)
+            y = self._per_cell(x)  # (B*H*W, nc)
         else:
             idx = cells.reshape(-1).nonzero().squeeze(1)
-            ys = self.block2(torch.relu(self.block1(x.index_select(0, idx))))  # (n, nc)
+            ys = self._per_cell(x.index_select(0, idx))  # (n, nc)
             y = torch.zeros(B * H * W, ys.shape[-1], dtype=ys.dtype, device=ys.device).index_copy(0, idx, ys)
         return y.reshape(B, H, W, -1).permute(0, 3, 1, 2)
+
+    #: cells per chunk of the per-cell network without autograd: the BiLSTMs' gates and states of a
+    #: chunk stay in the CPU's cache (on 2 threads 1.5x faster than all 40 k cells of a frame at once)
+    CELL_CHUNK = 8192
+
+    def _per_cell(self, x: torch.Tensor) -> torch.Tensor:
+        """The two BiLSTM blocks on cells (N, S, C) -> (N, n_out); in chunks of :attr:`CELL_CHUNK`
+        cells when nothing needs gradients (every cell is independent: the same values)."""
+        if torch.is_grad_enabled() or x.shape[0] <= self.CELL_CHUNK:
+            return self.block2(torch.relu(self.block1(x)))
+        return torch.cat([self.block2(torch.relu(self.block1(c))) for c in x.split(self.CELL_CHUNK)])
 
     def extra_repr(self) -> str:
         return f"halo={self.halo}, conv_mode={self.cfg.conv_mode!r}"
