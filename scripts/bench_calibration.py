@@ -54,7 +54,19 @@ TARGETS = {"median_deg": 0.3, "p90_deg": 0.6, "height_pct": 5.0, "time_ratio": 0
 
 def make_clip(cache: Path, seed: int, scenario: str, args) -> dict:
     """Generate (or reuse from the cache) one synthetic clip; returns its paths."""
-    return cached_clip(cache, seed, scenario, args)
+    return cached_clip(cache, seed, scenario, args, **({"edge_lines": False} if args.no_edge_lines else {}))
+
+
+def ego_lane_bounds(synth: dict) -> str:
+    """``"curb"`` when the ego starts in an outer lane of its road without edge lines (one side is the
+    curb, not paint), else ``"paint"``."""
+    if synth["config"].get("edge_lines", True):
+        return "paint"
+    road = synth["world"]["roads"][0]
+    lw, n_fwd, two_way = road["lane_width"], road["lanes_forward"], road["two_way"]
+    right_edge = -n_fwd * lw if two_way else -n_fwd * lw / 2.0
+    k = int((synth["drive"]["lane_offset_start"] - right_edge) // lw)  # 0: the rightmost lane
+    return "curb" if k <= 0 or (not two_way and k >= n_fwd - 1) else "paint"
 
 
 def decode_seconds(video: str) -> tuple[float, float]:
@@ -82,6 +94,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="instead: the calibrations a built dataset holds (DIR/clips/<id>/calibration.json) against the "
                          "synthetic truth of its clips (--truth; default DIR/../source/truth, as scripts/make_synth_dataset.py lays out)")
     ap.add_argument("--truth", type=Path, metavar="DIR", help="with --dataset: folder of <clip id>/camera.json")
+    ap.add_argument("--no-edge-lines", action="store_true",
+                    help="clips without painted edge lines (bddmap synth --no-edge-lines): an outer ego lane is "
+                         "bounded by one painted line and the curb")
     ap.add_argument("--focal-truth", metavar="PX,PX,..",
                     help="instead: render every clip with these focal lengths (px at 1280 width; synth focal_px) and "
                          "report --focal auto's estimate, with the lane-width prior and with the true --height")
@@ -200,7 +215,7 @@ def bench_clip(cache: Path, k: int, args) -> dict:
     row = {
         "seed": seed, "scenario": scenario, "clip_id": rec["clip_id"],
         "yaw_true": cam["yaw_deg"], "pitch_true": cam["pitch_deg"], "h_true": cam["camera_height"],
-        "lane_width_true": true_lane_width(synth), "generate_s": round(t_gen, 2),
+        "lane_width_true": true_lane_width(synth), "generate_s": round(t_gen, 2), "ego_lane": ego_lane_bounds(synth),
     }
     try:
         traj = run_trajectory(ing.clip).trajectory
@@ -297,17 +312,22 @@ def print_row(r: dict, header: bool = False) -> None:
     if r.get("status") != "ok":
         print(f"{r['seed']:>4} {r['scenario']:<12} {r['yaw_true']:>8.2f} {'-':>7} {'-':>6} | {r['pitch_true']:>10.2f} {'-':>6} {'-':>6} | "
               f"{r['h_true']:>6.2f} {'-':>5} {'-':>3} {'-':>6} {'-':>6} {'-':>5} | {r.get('status')}"
-              + (f"  cal {r['t_cal']:.3f} s / dec {r['t_dec']:.3f} s" if "t_cal" in r else ""))
+              + (f"  cal {r['t_cal']:.3f} s / dec {r['t_dec']:.3f} s" if "t_cal" in r else "")
+              + ("  (curb)" if r.get("ego_lane") == "curb" else ""))
         return
     print(f"{r['seed']:>4} {r['scenario']:<12} {r['yaw_true']:>8.2f} {r['yaw_est']:>7.2f} {r['yaw_err']:>+6.2f} | "
           f"{r['pitch_true']:>10.2f} {r['pitch_est']:>6.2f} {r['pitch_err']:>+6.2f} | {r['h_true']:>6.2f} {r['h_est']:>5.2f} "
           f"{r['h_source'][0]:>3} {r['h_err_pct']:>+6.1f} {r['h_prior_err_pct']:>+6.1f} {r['h_err36_pct']:>+5.1f} | {r['inliers']:>2}/{r['key_frames']:<2} "
-          f"{r['spread_yaw']:>5.2f}/{r['spread_pitch']:<5.2f} | {r['t_cal']:>6.3f} {r['t_dec']:>6.3f} {r['ratio']:>5.2f} {r['cpu_ratio']:>5.2f}", flush=True)
+          f"{r['spread_yaw']:>5.2f}/{r['spread_pitch']:<5.2f} | {r['t_cal']:>6.3f} {r['t_dec']:>6.3f} {r['ratio']:>5.2f} {r['cpu_ratio']:>5.2f}"
+          + ("  (curb)" if r.get("ego_lane") == "curb" else ""), flush=True)
 
 
 def summarise(rows: list[dict]) -> dict:
     ok = [r for r in rows if r.get("status") == "ok"]
     out = {"clips": len(rows), "calibrated": len(ok), "rejected": [f"seed {r['seed']}: {r.get('status')}" for r in rows if r.get("status") != "ok"]}
+    curb = [r for r in rows if r.get("ego_lane") == "curb"]
+    if curb:
+        out["curb_ego_lane"] = f"{sum(r.get('status') == 'ok' for r in curb)} of {len(curb)} calibrated"
     if not ok:
         return out
     def stats(key):
@@ -344,6 +364,8 @@ def summarise(rows: list[dict]) -> dict:
 def print_summary(s: dict) -> None:
     print()
     print(f"clips {s['clips']}, calibrated {s['calibrated']}" + (f", not calibrated: {'; '.join(s['rejected'])}" if s["rejected"] else ""))
+    if "curb_ego_lane" in s:
+        print(f"{'ego lane: one line and the curb':<32} {s['curb_ego_lane']}")
     if "yaw_abs_err_deg" not in s:
         return
     print(f"{'height from motion':<32} {s['height_from_motion']} clips"

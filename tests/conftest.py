@@ -54,13 +54,14 @@ _ROAD_TEXTURE = None
 
 
 def render_road_frame(width=1280, height=720, yaw=0.0, pitch=0.0, camera_height=1.4, focal=None,
-                      lane_width=3.6, offset=0.0, phase=0.0, hood_rows=0, noise=3.0, seed=0, lines=None):
+                      lane_width=3.6, offset=0.0, phase=0.0, hood_rows=0, noise=3.0, seed=0, lines=None, curb=None):
     """A BGR frame of a straight flat road seen by a camera of known mount (``bddmap.core.geometry``).
 
     The ego lane's lines lie at ego ``y = offset +- lane_width / 2`` (dashed 3 m / 9 m gap,
     shifted back by ``phase`` metres), the next lines out are solid; ``lines`` replaces them
     with ``[(y, "solid"|"dashed"), ...]`` (``[]``: a road without markings).  Painted lines
     are 0.15 m wide, drawn as anti-aliased polygons (clipped to the camera's near plane).
+    ``curb`` (a y < 0): the asphalt ends there on the right, a light grey sidewalk beyond.
     Returns ``(frame (H, W, 3) uint8, K, camera_from_ego)``.
     """
     import cv2
@@ -111,6 +112,8 @@ def render_road_frame(width=1280, height=720, yaw=0.0, pitch=0.0, camera_height=
     tex = cv2.warpPerspective(_ROAD_TEXTURE, Hm @ ego_from_texel, (width, height), flags=cv2.INTER_LINEAR,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
     img[ground] = np.clip(90.0 + tex[ground], 0, 255).astype(np.uint8)[:, None]
+    if curb is not None:
+        fill([0.5, 300, 300, 0.5], [-40, -40, curb, curb], (160, 160, 160))
     if lines is None:
         lines = [(offset + lane_width / 2, "dashed"), (offset - lane_width / 2, "dashed"),
                  (offset + 1.5 * lane_width, "solid"), (offset - 1.5 * lane_width, "solid")]

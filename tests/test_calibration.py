@@ -311,3 +311,38 @@ def test_brent_root_matches_scipy():
         assert abs(r - brentq(f, a, b, xtol=1e-15, rtol=1e-15)) < 1e-12 and abs(f(r)) < 1e-9
     with pytest.raises(ValueError):
         brent_root(lambda x: x * x + 1, -1.0, 1.0)
+
+
+def test_a_lane_bounded_by_one_line_and_the_curb_calibrates(synth_clip, tmp_path, capsys):
+    """An urban street without edge lines (bddmap synth --no-edge-lines): the ego lane has a painted line
+    on one side and the curb on the other.  Without painted pairs enough the road's edge serves, within
+    the targets; neither the lane-width prior's height nor a scale check on it is trusted (the width is
+    no lane's): the summary says so instead of warning about the GPS.  Without road edges: rejected."""
+    from bddmap.calibration.lane_detector import DetectorConfig
+    from bddmap.ingest.stage import ingest
+    from bddmap.trajectory.stage import run_stage as run_trajectory
+
+    clip = synth_clip(seed=2, duration=12.0, width=320, height=180, scenario="straight", edge_lines=False)
+    cam = json.loads(Path(clip.camera).read_text())
+    out = tmp_path / "clip"
+    rc = main(["calibrate", str(clip.video), "--info", str(clip.info), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    doc = json.loads((out / "calibration.json").read_text())
+    validate("calibration", doc)
+    assert abs(doc["yaw_deg"] - cam["yaw_deg"]) <= 0.3 and abs(doc["pitch_deg"] - cam["pitch_deg"]) <= 0.3
+    inl = [k for k in doc["key_frame_estimates"] if k["inlier"]]
+    assert len(inl) >= 5 and sum(k.get("road_edge", False) for k in inl) > len(inl) / 2
+    assert doc["candidates"]["road_edge_pairs"] > 0 and doc["method"]["road_edge_key_frames"] > len(inl) / 2
+    assert "road edge" in doc["quality"]["gps_to_visual_speed"]["why"]
+    assert "GPS speed" not in err
+    if doc["method"]["height_source"] == "lane_width":
+        assert "road edge" in doc["quality"]["height"]["warning"] and "give --height" in err
+    ing = ingest(clip.video, info=clip.info, clip_dir=tmp_path / "again")
+    traj = run_trajectory(ing.clip).trajectory
+    m = ing.manifest
+    cfg = CalibrationConfig(detector=DetectorConfig(road_edges=False))
+    with pytest.raises(RejectedClip) as e:
+        calibrate(clip.video, image_size=(m["width"], m["height"]), trajectory=traj, config=cfg,
+                  rotation=m["rotation"], frame_count=m["frame_count"], fps=m["fps"])
+    assert e.value.reason == "no_key_frames"

@@ -9,7 +9,7 @@ from conftest import render_road_frame
 
 from bddmap.core import geometry as G
 from bddmap.core.errors import InputError
-from bddmap.calibration.lane_detector import LaneDetector
+from bddmap.calibration.lane_detector import DetectorConfig, LaneDetector
 from bddmap.calibration.lanes import FrameLanes, LaneLine, ego_pair, fit_image_line, lanes_to_json, load_lanes, save_lanes
 from bddmap.core.schemas import validate
 
@@ -47,6 +47,27 @@ def test_detector_finds_the_two_ego_lines(seed):
     # the solid outer lines are found too, and typed solid
     others = [ln for ln in res.lines if ln.side is None]
     assert any(ln.type == "solid" for ln in others)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_lane_with_one_painted_line_takes_the_road_edge(seed):
+    """A dashed line on the left and the asphalt's edge on the right (a curb, no edge line): the right ego
+    line is the edge (type boundary) where it is on the ground; with a painted line inside it, the paint."""
+    rng = np.random.default_rng(seed)
+    yaw, pitch = np.radians(rng.uniform(-3, 3)), np.radians(rng.uniform(0, 3))
+    h, off, curb = rng.uniform(1.2, 1.6), rng.uniform(-0.3, 0.3), -float(rng.uniform(2.0, 2.6))
+    img, K, T = render_road_frame(1280, 720, yaw, pitch, h, offset=off, phase=rng.uniform(0, 12), seed=seed,
+                                  lines=[(off + 1.8, "dashed"), (off + 5.4, "solid")], curb=curb)
+    left, right = LaneDetector((1280, 720)).detect(img).ego_lines()
+    assert left is not None and left.type == "dashed" and max_distance(left.points, true_image_line(K, T, off + 1.8)) < 2.0
+    assert right is not None and right.type == "boundary"
+    assert max_distance(right.points, true_image_line(K, T, curb)) < 3.0
+    painted, _, _ = render_road_frame(1280, 720, yaw, pitch, h, offset=off, seed=seed,
+                                      lines=[(off + 1.8, "dashed"), (off - 1.8, "solid")], curb=curb)
+    _, right = LaneDetector((1280, 720)).detect(painted).ego_lines()
+    assert right.type == "solid" and max_distance(right.points, true_image_line(K, T, off - 1.8)) < 2.0
+    no_edges = LaneDetector((1280, 720), config=DetectorConfig(road_edges=False)).detect(img)
+    assert no_edges.ego_lines()[1] is None
 
 
 def test_detector_on_a_road_without_markings_finds_no_pair():

@@ -494,3 +494,20 @@ def test_real_phone_options_on_the_command_line_are_recorded_in_the_truth(tmp_pa
     assert (c["gps_speed_bias"], c["gps_lag"], c["gps_freeze"], c["focal_px"]) == (-0.05, 2.0, True, 60.0)
     assert truth["gps"]["lag_s"] == 2.0 and truth["gps"]["speed_bias"] == -0.05
     assert json.loads(next(tmp_path.glob("truth/*/camera.json")).read_text())["focal"] == 60.0
+
+
+def test_no_edge_lines_removes_only_the_edge_lines():
+    """--no-edge-lines: the solid edge lines are neither painted nor in the truth; every other element
+    (dashed lines with their phases, the centre line, curbs, crossings) is the default world's."""
+    base = SynthConfig(seed=5, duration=6.0, width=256, height=144, scenario="intersection", vehicles=0)
+    w0 = plan(base).world
+    w1 = plan(dataclasses.replace(base, edge_lines=False)).world
+
+    def key(e):
+        cls, geom, attrs = e
+        return cls, round(geom.length, 3), json.dumps(attrs, sort_keys=True)
+
+    solid = [e for e in w0.elements if e[0] == "divider" and e[2].get("style") == "solid"]
+    assert solid and not [e for e in w1.elements if e[0] == "divider" and e[2].get("style") == "solid"]
+    assert sorted(map(key, w1.elements)) == sorted(key(e) for e in w0.elements if e not in solid)
+    assert sum(e[0] == "boundary" for e in w1.elements) >= 2  # the curbs bound the road instead

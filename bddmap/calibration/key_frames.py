@@ -34,7 +34,7 @@ class LinePairs:
 
     def __init__(self, size, cfg: CalibrationConfig, counts: dict):
         self.size, self.cfg, self.counts = size, cfg, counts
-        self.pairs = []  # (index, left line, right line, confidence, lateral offset, width ratio)
+        self.pairs = []  # (index, left line, right line, confidence, lateral offset, width ratio, road edge)
         self.examined = 0
 
     def __call__(self, fl: FrameLanes):
@@ -109,7 +109,8 @@ def _line_pair(frame: FrameLanes, size, cfg: CalibrationConfig, counts: dict):
     lateral = ((ub_l + ub_r) / 2.0 - u_vp) / (ub_r - ub_l)  # lane widths, ~ -(offset of the car)
     width_ratio = (ub_r - ub_l) / (vb - v_vp)  # ~ lane width / camera height
     conf = min(pair[0].confidence, pair[1].confidence)
-    return ll, lr, conf, lateral, width_ratio
+    edge = any(ln.type == "boundary" for ln in pair)  # a road edge (curb, shoulder) instead of paint
+    return ll, lr, conf, lateral, width_ratio, edge
 
 
 def _ego_lane_width(rho: np.ndarray, tol: float) -> np.ndarray:
@@ -152,7 +153,7 @@ def _first_detector(first, size, f: float, cfg: CalibrationConfig, hood_v, consi
     whose road rows start just below the horizon those frames show (fewer rows: faster,
     and no clutter above the horizon)."""
     det = LaneDetector(size, f, cfg.detector, hood_v=hood_v)
-    vps = []
+    vps = {False: [], True: []}  # by whether a line of the pair is the road's edge
     for j, im in first:
         fl = det.detect(im, j)
         consider(fl)
@@ -162,7 +163,9 @@ def _first_detector(first, size, f: float, cfg: CalibrationConfig, hood_v, consi
             lr, _, _ = fit_image_line(np.asarray(pair[1].points))
             vp = np.cross(ll, lr)
             if abs(vp[2]) > 1e-12:
-                vps.append(vp[1] / vp[2])
+                vps[any(ln.type == "boundary" for ln in pair)].append(vp[1] / vp[2])
+    # painted pairs fix the horizon; a road edge only where they are too few (a lane bounded by a curb)
+    vps = vps[False] if len(vps[False]) >= 3 else vps[False] + vps[True]
     if len(vps) >= 3:
         v_h = float(np.median(vps))
         margin = f * math.tan(math.radians(1.0))  # the horizon may sit 1 deg higher elsewhere
@@ -229,13 +232,14 @@ def select_key_frames(pairs, K, fps: float, trajectory, cfg: CalibrationConfig, 
     for p, ok in zip(pairs, stable):
         if not ok:
             continue
-        i, ll, lr, conf, lat, _ = p
+        i, ll, lr, conf, lat, _, edge = p
         try:
             yaw, pitch, rounds = solve_key_frame(ll, lr, K)
         except ValueError:
             counts["unsolvable"] = counts.get("unsolvable", 0) + 1
             continue
-        estimates.append(KeyFrameEstimate(index=int(i), left=ll, right=lr, yaw=yaw, pitch=pitch, rounds=rounds, confidence=conf, lateral=lat))
+        estimates.append(KeyFrameEstimate(index=int(i), left=ll, right=lr, yaw=yaw, pitch=pitch, rounds=rounds,
+                                          confidence=conf, lateral=lat, road_edge=bool(edge)))
     if cfg.heading_correction and trajectory is not None:
         estimates = _heading_correction(estimates, trajectory, fps, cfg)
     return estimates

@@ -5,7 +5,11 @@ well-trained PV lane detection model"; bddmap ships this one): a row-adaptive
 ridge filter (a bright stripe about as wide as a painted marking, darker on both
 sides) on the road rows of a downscaled grey frame, sub-pixel ridge centres, then
 sequential RANSAC line fits on each side of the image centre and a quadratic
-refinement.  It returns image-pixel polylines with a confidence
+refinement.  A side without a painted ego line (an urban lane bounded by a curb,
+a road without edge lines) takes the road's edge instead: the innermost straight
+step from the asphalt to brighter ground (a curb, a sidewalk, a light shoulder),
+found the same way on a step filter (type ``"boundary"``).  Any pair of lines
+parallel to the lane serves the calibration's geometry.  It returns image-pixel polylines with a confidence
 (:class:`bddmap.calibration.lanes.FrameLanes`), and marks the ego vehicle's left
 and right lines.  Conventions as in :mod:`bddmap.calibration.lanes`.
 
@@ -47,6 +51,8 @@ class DetectorConfig:
     min_slope: float = 0.3  # |du/dv| of an ego-lane line: lateral offset >= ~0.4 m
     max_slope: float = 8.0
     min_rows: int = 12  # a line needs ridge points on at least this many rows
+    road_edges: bool = True  # a side without a painted ego line: the road's edge (a step to brighter ground)
+    min_edge_contrast: float = 20.0  # grey levels the outer side of a road edge must rise above the road
     seed: int = 0  # RANSAC sampling is deterministic
 
 
@@ -123,9 +129,9 @@ class LaneDetector:
             roi = cv2.resize(roi, (self.ww, self.rows), interpolation=cv2.INTER_AREA)
         return roi.astype(np.float32)
 
-    def ridge(self, frame: np.ndarray) -> np.ndarray:
+    def ridge(self, frame: np.ndarray, gray: np.ndarray | None = None) -> np.ndarray:
         """Ridge response (rows, work_width) float32: min(centre - left, centre - right)."""
-        g = self._gray_roi(frame)
+        g = self._gray_roi(frame) if gray is None else gray
         resp = np.zeros_like(g)
         W = self.ww
         for r0, r1, half, m in self._bands:
@@ -139,15 +145,35 @@ class LaneDetector:
             resp[r0:r1, d : W - d] = np.minimum(c - sm[:, : W - 2 * d], c - sm[:, 2 * d :])
         return resp
 
-    def ridge_points(self, frame: np.ndarray):
+    def ridge_points(self, frame: np.ndarray, gray: np.ndarray | None = None):
         """Sub-pixel ridge centres: (u, v) full-size pixels (N, 2) and weights (N,)."""
-        resp = self.ridge(frame)
+        return self._peaks(self.ridge(frame, gray), self.cfg.min_contrast)
+
+    def step(self, gray: np.ndarray, sign: float, floor: float | None = None) -> np.ndarray:
+        """Road-edge response (rows, work_width) float32 for lines on side ``sign`` (-1 left, +1 right):
+        the mean grey of a box just outside (away from the image centre) less that of a box just inside,
+        each twice a marking's width, so a step from the asphalt up to a curb or sidewalk peaks at the step.
+        With ``floor``, 0 where the outside is darker than it (a shadow's edge rises only to the asphalt)."""
+        resp = np.zeros_like(gray)
+        W = self.ww
+        for r0, r1, half, _m in self._bands:
+            b = 2 * half + 1  # a box of about two marking widths
+            box = cv2.blur(gray[r0:r1], (2 * b + 1, 1), borderType=cv2.BORDER_REPLICATE)
+            d = b + 1
+            if W <= 2 * d:
+                continue
+            out, inn = (box[:, 2 * d :], box[:, : W - 2 * d]) if sign > 0 else (box[:, : W - 2 * d], box[:, 2 * d :])
+            resp[r0:r1, d : W - d] = np.where(out >= floor, out - inn, 0.0) if floor is not None else out - inn
+        return resp
+
+    def _peaks(self, resp: np.ndarray, min_contrast: float):
+        """Sub-pixel peaks along the rows of a response above its threshold: (u, v) (N, 2), weights (N,)."""
         cfg = self.cfg
-        strong = resp[resp > cfg.min_contrast]
+        strong = resp[resp > min_contrast]
         if strong.size < cfg.min_rows:
             return np.zeros((0, 2)), np.zeros(0)
         k = int(0.9 * (strong.size - 1))
-        thr = max(cfg.min_contrast, cfg.relative_threshold * float(np.partition(strong, k)[k]))
+        thr = max(min_contrast, cfg.relative_threshold * float(np.partition(strong, k)[k]))
         mid = resp[:, 1:-1]
         peak = (mid > thr) & (mid >= resp[:, :-2]) & (mid > resp[:, 2:])
         r, c = np.nonzero(peak)
@@ -169,17 +195,26 @@ class LaneDetector:
         """Lane lines of one frame; the ego pair (if found) carries ``side``."""
         if not self.ok:
             return FrameLanes(index=int(index))
-        pts, w = self.ridge_points(frame)
-        if len(pts) < 2 * self.cfg.min_rows:
-            return FrameLanes(index=int(index))
+        gray = self._gray_roi(frame)
+        pts, w = self.ridge_points(frame, gray)
         rng = np.random.default_rng(self._rng_seed + int(index))
         used = np.zeros(len(pts), bool)
         fits = []
-        for sign in (-1.0, 1.0):  # left lines have du/dv < 0, right lines > 0
-            fits += self._fit_side(pts, w, sign, rng, used)
+        if len(pts) >= 2 * self.cfg.min_rows:
+            for sign in (-1.0, 1.0):  # left lines have du/dv < 0, right lines > 0
+                fits += self._fit_side(pts, w, sign, rng, used)
         vp = self._vanishing_point(fits)
         if vp is not None:
             fits += self._vp_pass(pts, w, used, fits, vp)
+        lanes = self._assemble(int(index), fits, vp)
+        missing = [s for s, ln in zip((-1.0, 1.0), lanes.ego_lines()) if ln is None] if self.cfg.road_edges else []
+        if not missing:
+            return lanes
+        # the asphalt's grey: the bottom third of the road rows, the middle fifth of the columns
+        road = float(np.median(gray[2 * self.rows // 3 :, 2 * self.ww // 5 : 3 * self.ww // 5]))
+        for sign in missing:  # the road's edge where no painted ego line is: the best-supported step line
+            ep, ew = self._peaks(self.step(gray, sign, road + self.cfg.min_edge_contrast), self.cfg.min_edge_contrast)
+            fits += [f + ("boundary",) for f in self._fit_side(ep, ew, sign, rng, np.zeros(len(ep), bool))[:1]]
         return self._assemble(int(index), fits, vp)
 
     def _vanishing_point(self, fits):
@@ -342,7 +377,7 @@ class LaneDetector:
         bottom = self.v1 - 1 - self.horizon_v
         dvs = self.row_v - self.horizon_v
         cands = {-1.0: [], 1.0: []}
-        for sign, q, rms, rows_hit, (d0, d1), contrast, _free in fits:
+        for sign, q, rms, rows_hit, (d0, d1), contrast, _free, *kind in fits:
             # rows of the ROI where the line is inside the image
             uu = q[0] + q[1] * dvs + q[2] * dvs**2
             n_inside = max(int(((uu >= 0) & (uu <= self.W - 1)).sum()), 1)
@@ -355,7 +390,8 @@ class LaneDetector:
             )
             u_bottom = q[0] + q[1] * bottom + q[2] * bottom**2
             cands[sign].append({"ub": u_bottom, "conf": conf, "q": q, "span": (d0, min(bottom, d1)),
-                                "type": "solid" if cover > 0.75 else "dashed", "contrast": contrast})
+                                "type": kind[0] if kind else ("solid" if cover > 0.75 else "dashed"),
+                                "contrast": contrast, "edge": bool(kind)})
         # two stripes a few decimetres apart are one double line (its centre counts):
         # lateral separation at the bottom row ~ du * height / (rows below the horizon)
         v_h = vp[1] if vp is not None else self.horizon_v
@@ -370,17 +406,19 @@ class LaneDetector:
                     d_top = 0.5 * (max(x["span"][0], y["span"][0]) + bottom)  # half-way up the shorter line
                     ut = lambda z: z["q"][0] + z["q"][1] * d_top + z["q"][2] * d_top**2  # noqa: E731
                     alike = 0.6 <= x["contrast"] / max(y["contrast"], 1e-6) <= 1.0 / 0.6  # not paint + curb
-                    if sep_m < 0.42 and alike and (ut(x) - ut(y)) * (x["ub"] - y["ub"]) >= 0:  # close, not crossing
+                    if (sep_m < 0.42 and alike and not (x["edge"] or y["edge"])
+                            and (ut(x) - ut(y)) * (x["ub"] - y["ub"]) >= 0):  # close, not crossing
                         merged[-1] = {"ub": 0.5 * (x["ub"] + y["ub"]), "conf": max(x["conf"], y["conf"]),
                                       "q": 0.5 * (x["q"] + y["q"]), "type": "double",
-                                      "contrast": 0.5 * (x["contrast"] + y["contrast"]),
+                                      "contrast": 0.5 * (x["contrast"] + y["contrast"]), "edge": False,
                                       "span": (min(x["span"][0], y["span"][0]), max(x["span"][1], y["span"][1]))}
                         continue
                 merged.append(x)
             cands[sign] = merged
         ego = {}
         for sign, name in ((-1.0, "left"), (1.0, "right")):
-            c = [x for x in cands[sign] if x["conf"] >= 0.2]
+            c = [x for x in cands[sign] if x["conf"] >= 0.2 and not x["edge"]]
+            c = c or [x for x in cands[sign] if x["conf"] >= 0.2]  # no painted line: the road's edge
             if c:  # the innermost line (closest to the image centre at the bottom row)
                 ego[name] = min(c, key=lambda x: abs(x["ub"] - self.cx))
         lines = []

@@ -380,9 +380,10 @@ def lag_warning(rec: dict | None, config: OdometryConfig = OdometryConfig()) -> 
 
 
 def quality_warnings(quality: dict | None) -> list[str]:
-    """The warnings of a calibration's ``quality`` block (scale, then lag), one line each."""
+    """The warnings of a calibration's ``quality`` block (height, scale, then lag), one line each."""
     q = quality or {}
-    return [w for w in (scale_warning(q.get("gps_to_visual_speed")), lag_warning(q.get("gps_lag"))) if w]
+    return [w for w in ((q.get("height") or {}).get("warning"), scale_warning(q.get("gps_to_visual_speed")),
+                        lag_warning(q.get("gps_lag"))) if w]
 
 
 def scale_check(sampler, trajectory, n_frames: int, K, cam_from_ego, size, hood_rows: int, have=(),

@@ -27,7 +27,10 @@ recorded here, the output in ``data_spec/schemas/calibration.schema.json``):
    vanishing point's height above the bottom row) as the narrowest width that
    recurs among the candidates (a missed dashed line, replaced by the next line out,
    makes a pair span two lanes: ``key_frames._ego_lane_width``); and the car's lateral
-   position in its lane stable over neighbouring candidates (no lane change).
+   position in its lane stable over neighbouring candidates (no lane change).  Pairs of a
+   painted line and the road's edge (the built-in detector's fallback on a side without
+   paint: a lane bounded by a curb) count only when the painted key frames are too few
+   and agree with them (:func:`_key_frames`).
 5. **Per key frame: the paper's procedure.**  Start from yaw = pitch = 0; cast both
    lines into the BEV (ground plane, ``image_from_ego_ground``); yaw = the rotation
    that turns the lines' axis of symmetry (the bisector of their directions) onto
@@ -234,10 +237,8 @@ def _calibrate(video, image_size, trajectory, cfg: CalibrationConfig, lanes, rot
         else:
             read = _pairs_from_video(sampler, good, n_frames, trajectory, fps, f, cfg, found, counts, quiet)
         counts["candidates"] = found.examined
-        counts["line_pairs"] = len(found.pairs)
         K = image_from_camera(f, W, H)
-        estimates = select_key_frames(found.pairs, K, fps, trajectory, cfg, counts)
-        counts["key_frames"] = len(estimates)
+        estimates = _key_frames(found.pairs, read, K, fps, trajectory, cfg, counts)
         method = _method(read, cfg)
         if len(estimates) < cfg.min_key_frames:
             raise RejectedClip(
@@ -251,6 +252,34 @@ def _calibrate(video, image_size, trajectory, cfg: CalibrationConfig, lanes, rot
     finally:
         if sampler is not None:
             sampler.close()
+
+
+def _key_frames(pairs, read: _Candidates, K, fps: float, trajectory, cfg: CalibrationConfig, counts: dict):
+    """Step 4-5: the key frames of the line pairs.  With the built-in detector, those of two painted lines
+    first; only when they are too few, also those pairing a painted line with the road's edge (a lane
+    bounded by a curb; ``road_edge`` key frames).  A lanes file's pairs are taken as they are."""
+    painted = [p for p in pairs if not p[6]] if read.source == "builtin" else pairs
+    counts["line_pairs"] = len(painted)
+    estimates = select_key_frames(painted, K, fps, trajectory, cfg, counts)
+    if len(estimates) < cfg.min_key_frames and len(painted) < len(pairs):
+        counts["road_edge_pairs"] = len(pairs) - len(painted)
+        with_edges = select_key_frames(pairs, K, fps, trajectory, cfg, counts)
+        if _agree(estimates, with_edges, cfg):
+            estimates = with_edges
+        else:  # a road edge that is not parallel to the painted lines (a shadow, a junction): not used
+            counts["road_edge_disagrees"] = 1
+    counts["key_frames"] = len(estimates)
+    return estimates
+
+
+def _agree(painted, with_edges, cfg: CalibrationConfig) -> bool:
+    """Whether the key frames with road edges give the mount yaw and pitch of the painted ones (when there
+    are at least 2 of those) within half of ``max_spread_deg``."""
+    if len(painted) < 2 or not with_edges:
+        return True
+    lim = math.radians(0.5 * cfg.max_spread_deg)
+    med = lambda es, f: float(np.median([f(e) for e in es]))  # noqa: E731
+    return all(abs(med(painted, f) - med(with_edges, f)) <= lim for f in (lambda e: e.yaw - e.heading, lambda e: e.pitch))
 
 
 def _pairs_from_file(lanes: dict[int, FrameLanes], good, n_frames: int, cfg: CalibrationConfig, found: LinePairs,
@@ -319,12 +348,28 @@ def _fit(estimates, K, size, trajectory, read: _Candidates, method: dict, counts
     residuals = residual_summary(final, lane_width)
     method["seconds"] = round(time.perf_counter() - t0, 4)
     method["detect_seconds"] = round(read.detect_seconds, 4)
+    quality = {}
+    n_edge = sum(k.road_edge for k in final if k.inlier)
+    if n_edge:
+        method["road_edge_key_frames"] = int(n_edge)  # inliers whose ego lane has a road edge for one line
+        if road_edge_lane(final) and method["height_source"] == "lane_width":
+            quality["height"] = {"source": "lane_width", "road_edge": True, "warning": (
+                f"the camera height ({cam_h:.2f} m) comes from the lane-width prior, but the ego lane is bounded by a "
+                "road edge (a curb or shoulder) on one side, so its width is not a lane's: give --height")}
     cal = Calibration(
         width=W, height_px=H, focal=float(K[0, 0]), yaw=yaw, pitch=pitch, roll=0.0, camera_height=cam_h,
         key_frames=tuple(final), spread=spread, residuals=residuals, method=method, candidates=counts, hood_v=read.hood_v,
+        quality=quality,
     )
     _check(yaw, pitch, cam_h, spread, cfg)
     return cal
+
+
+def road_edge_lane(key_frames) -> bool:
+    """Whether most inlier key frames pair a painted line with the road's edge (a curb, a shoulder): their
+    width is then no lane width, so neither the lane-width prior's height nor a scale check on it holds."""
+    inl = [k for k in key_frames if k.inlier]
+    return bool(inl) and 2 * sum(k.road_edge for k in inl) > len(inl)
 
 
 def _camera_height(w1: float, K, yaw: float, pitch: float, trajectory, read: _Candidates, method: dict,
@@ -383,16 +428,20 @@ def _check_scale(cal: Calibration, sampler, read: _Candidates, trajectory, cfg: 
     else:  # the lane-width prior's height: prior / BEV lane width at height 1
         h_ref, source = cfg.lane_width * cal.camera_height / float(cal.residuals["lane_width_m"]), "lane_width"
     head = {"height": round(h_ref, 4), "height_source": source}
-    if not sc.enabled or sampler is None or trajectory is None or not math.isfinite(h_ref):
-        why = "off" if not sc.enabled else "no GPS trajectory to compare with" if trajectory is None else "no frames decoded (lanes file)"
-        return replace(cal, quality={"gps_to_visual_speed": {**head, "pairs": 0, "median": None, "agrees": None, "why": why}})
+    edge = source == "lane_width" and road_edge_lane(cal.key_frames)
+    if not sc.enabled or sampler is None or trajectory is None or not math.isfinite(h_ref) or edge:
+        why = ("off" if not sc.enabled else "no GPS trajectory to compare with" if trajectory is None
+               else "no frames decoded (lanes file)" if sampler is None or not math.isfinite(h_ref)
+               else "the ego lane is bounded by a road edge: its width is no lane's (give --height to check)")
+        return replace(cal, quality={**cal.quality,
+                                     "gps_to_visual_speed": {**head, "pairs": 0, "median": None, "agrees": None, "why": why}})
     hood_rows = 0 if cal.hood_v is None else cal.height_px - int(cal.hood_v)
     T = camera_from_ego(cal.yaw, cal.pitch, cal.roll, h_ref)
     rec, lag = scale_check(sampler, trajectory, read.n_frames, cal.K, T, (cal.width, cal.height_px), hood_rows,
                            have=read.frames, config=sc, quiet=quiet)
     rec = {**head, **rec}
     lag["applied_s"] = float(trajectory.report.get("gps_lag_s", 0.0))  # the --gps-lag the trajectory was built with
-    cal = replace(cal, quality={"gps_to_visual_speed": rec, "gps_lag": lag})
+    cal = replace(cal, quality={**cal.quality, "gps_to_visual_speed": rec, "gps_lag": lag})
     if cfg.strict and rec["agrees"] is False:
         raise RejectedClip(
             f"GPS speed {rec['gps_speed_mps']:.1f} m/s is {rec['median']:.2f} x the road speed the camera sees "

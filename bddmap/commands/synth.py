@@ -44,6 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="camera focal length in pixels (default 700 x width / 1280)")
     p.add_argument("--vehicles", type=bounded_int(0, 20), default=None, metavar="N", help="number of other vehicles (default: 0-4 from the seed)")
     p.add_argument("--no-shadows", dest="shadows", action="store_false", help="no tree/building shadows on the ground")
+    p.add_argument("--no-edge-lines", dest="edge_lines", action="store_false",
+                   help="no painted edge lines: the outer lanes end at the curb (an urban street)")
     p.add_argument("--encoder", choices=ENCODERS, default=d.encoder, help="video encoder (default auto: libx264, else OpenCV mp4v)")
     p.add_argument("--force", action="store_true", help="overwrite an existing clip with the same id")
     add_quiet(p)
@@ -69,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
         focal_px=args.focal,
         vehicles=args.vehicles,
         shadows=args.shadows,
+        edge_lines=args.edge_lines,
         encoder=args.encoder,
     )
     t0 = time.perf_counter()

@@ -110,6 +110,7 @@ class KeyFrameEstimate:
     heading: float = 0.0  # car's heading relative to the lane (rad, CCW), from its lateral drift
     inlier: bool = True
     residuals: dict = field(default_factory=dict)
+    road_edge: bool = False  # one of the two lines is the road's edge (a curb, a shoulder), not paint
 
 
 @dataclass(frozen=True)
@@ -185,6 +186,7 @@ class Calibration:
                     "left_line": np.round(k.left, 8).tolist(),
                     "right_line": np.round(k.right, 8).tolist(),
                     **{key: round(float(v), 5) for key, v in k.residuals.items()},
+                    **({"road_edge": True} if k.road_edge else {}),
                 }
                 for k in self.key_frames
             ],
@@ -210,7 +212,7 @@ class Calibration:
                     yaw=math.radians(k["yaw_deg"]), pitch=math.radians(k["pitch_deg"]), rounds=int(k.get("rounds", 0)),
                     confidence=float(k.get("confidence", 1.0)), lateral=float(k.get("lateral_offset", 0.0)),
                     heading=math.radians(k.get("heading_deg", 0.0)),
-                    inlier=bool(k["inlier"]), residuals=res,
+                    inlier=bool(k["inlier"]), residuals=res, road_edge=bool(k.get("road_edge", False)),
                 )
             )
         return cls(

@@ -22,7 +22,7 @@ but still carry their relative position.  All cells are computed at once with
 batched tensor products (no Python loop over cells): ``W_k``/``W_v`` are 1x1
 convolutions, and the neighbourhood is read as ``k x k`` shifted views of the
 zero-padded projections, so no tensor ``k x k`` times the features' size is
-built (3x faster than ``F.unfold`` at 200 x 200 cells; the same values).
+built (faster than ``F.unfold``; the same values, :meth:`LocalSpatialAttention.forward_unfold`).
 """
 
 from __future__ import annotations

@@ -122,7 +122,8 @@ def plan(config: SynthConfig) -> SynthPlan:
             s_stop = lon.stop["s_stop"]
         elif lon.start_from_rest and g_drive.random() < 0.6:
             s_stop = 0.0
-    world = build_world(spec, g_world, float(lon.s.min()), float(lon.s.max()), s_stop, config.shadows)
+    world = build_world(spec, g_world, float(lon.s.min()), float(lon.s.max()), s_stop, config.shadows,
+                        config.edge_lines)
     lat = plan_lateral(g_drive, world.spine, lon, config.duration, junction_zones(world), config.lane_changes)
     drive = Drive(world.spine, lon, lat)
 

@@ -40,6 +40,7 @@ class SynthConfig:
     stops: bool | None = None  # the ego stops once during the clip; None: from seed and scenario
     lane_changes: bool | None = None  # the ego changes lanes; None: from the seed (needs 2+ lanes)
     shadows: bool = True  # static shadows (trees, buildings) on the ground
+    edge_lines: bool = True  # solid edge lines; False: the outer lanes end at the curb (an urban street)
     hood_frac: float | None = None  # hood height as a fraction of the frame height; None: 0-0.15
     sensor_noise: float = 2.5  # std of the per-pixel sensor noise (8-bit levels)
     encoder: str = "auto"  # auto (libx264, else OpenCV mp4v) | libx264 | mp4v

@@ -65,9 +65,10 @@ class Painter:
     """Collects the painted layers and the labelled elements of the world's roads, drawing every
     random choice (widths, dash phases, stripe sizes, patches, shadows) from ``rng`` in order."""
 
-    def __init__(self, rng: np.random.Generator, shadows: bool):
+    def __init__(self, rng: np.random.Generator, shadows: bool, edge_lines: bool = True):
         self.rng = rng
         self.shadows = shadows
+        self.edge_lines = edge_lines  # False: no solid edge lines (they draw nothing random: the rest is unchanged)
         self.elements: list[tuple[str, object, dict]] = []
         self.layers: dict[str, list] = {k: [] for k in ("paint_white", "paint_yellow", "patch_dark", "patch_light", "shadow")}
         self.paint = {"dash_width": float(rng.uniform(0.10, 0.15)), "edge_width": float(rng.uniform(0.12, 0.20))}
@@ -96,6 +97,8 @@ class Painter:
         else:
             lines += [(road.right_edge + k * road.lane_width, "dashed", "white") for k in range(1, road.n_fwd)]
             lines += [(road.right_edge, "solid", "white"), (road.left_edge, "solid", "yellow")]
+        if not self.edge_lines:
+            lines = [ln for ln in lines if ln[1] != "solid"]
         for d, kind, colour in lines:
             layer = self.layers["paint_yellow" if colour == "yellow" else "paint_white"]
             for s0, s1 in pieces:

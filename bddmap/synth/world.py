@@ -336,6 +336,7 @@ def build_world(
     s_ego_max: float,
     s_stop_junction: float | None = None,
     shadows: bool = True,
+    edge_lines: bool = True,
 ) -> World:
     """Lay out the roads around the ego's drive from arc length ``s_ego_min`` to ``s_ego_max``.
 
@@ -344,7 +345,7 @@ def build_world(
     world of a seed never changes).
     """
     S = max(s_ego_max, 1.0)
-    painter = Painter(rng, shadows)
+    painter = Painter(rng, shadows, edge_lines)
     crossings = []  # (spine arc length, angle, cross-road parameters) of each junction
     if spec.scenario in ("intersection", "mixed"):
         crossings.append(_first_junction(spec, rng, S, s_stop_junction))
