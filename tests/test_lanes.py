@@ -68,6 +68,9 @@ def test_a_lane_with_one_painted_line_takes_the_road_edge(seed):
     assert right.type == "solid" and max_distance(right.points, true_image_line(K, T, off - 1.8)) < 2.0
     no_edges = LaneDetector((1280, 720), config=DetectorConfig(road_edges=False)).detect(img)
     assert no_edges.ego_lines()[1] is None
+    # no paint at all: two road edges make no pair (the edge only stands in for one missing line)
+    bare, _, _ = render_road_frame(1280, 720, yaw, pitch, h, offset=off, seed=seed, lines=[], curb=curb)
+    assert LaneDetector((1280, 720)).detect(bare).ego_lines() == (None, None)
 
 
 def test_detector_on_a_road_without_markings_finds_no_pair():

@@ -65,12 +65,26 @@ def detect_candidates(frames, extra, size, f: float, cfg: CalibrationConfig, con
 
 
 def _line_pair(frame: FrameLanes, size, cfg: CalibrationConfig, counts: dict):
-    """(left line, right line, confidence, lateral) of a frame, or None (counted by reason)."""
-    W, H = size
+    """(left line, right line, confidence, lateral, width ratio, road edge) of a frame, or None (counted by
+    reason; a pair with the road's edge counts as ``no_line_pair`` of painted lines, and its own reasons
+    under ``road_edge_...``)."""
     pair = ego_pair(frame, size, cfg.min_line_confidence)
-    if pair is None:
+    if pair is None or any(ln.type == "boundary" for ln in pair):
         counts["no_line_pair"] = counts.get("no_line_pair", 0) + 1
+    if pair is None:
         return None
+    if any(ln.type == "boundary" for ln in pair):
+        edge_counts: dict = {}
+        p = _line_pair_checks(pair, size, cfg, edge_counts)
+        for k, v in edge_counts.items():
+            counts[f"road_edge_{k}"] = counts.get(f"road_edge_{k}", 0) + v
+        return p
+    return _line_pair_checks(pair, size, cfg, counts)
+
+
+def _line_pair_checks(pair, size, cfg: CalibrationConfig, counts: dict):
+    """:func:`_line_pair`'s checks of one pair of lines."""
+    W, H = size
     lines = []
     sag_max = cfg.max_sagitta_px * W / 1280.0
     for ln in pair:
@@ -153,19 +167,17 @@ def _first_detector(first, size, f: float, cfg: CalibrationConfig, hood_v, consi
     whose road rows start just below the horizon those frames show (fewer rows: faster,
     and no clutter above the horizon)."""
     det = LaneDetector(size, f, cfg.detector, hood_v=hood_v)
-    vps = {False: [], True: []}  # by whether a line of the pair is the road's edge
+    vps = []
     for j, im in first:
         fl = det.detect(im, j)
         consider(fl)
         pair = ego_pair(fl, size, cfg.min_line_confidence)
-        if pair is not None:
+        if pair is not None and not any(ln.type == "boundary" for ln in pair):  # painted pairs fix the horizon
             ll, _, _ = fit_image_line(np.asarray(pair[0].points))
             lr, _, _ = fit_image_line(np.asarray(pair[1].points))
             vp = np.cross(ll, lr)
             if abs(vp[2]) > 1e-12:
-                vps[any(ln.type == "boundary" for ln in pair)].append(vp[1] / vp[2])
-    # painted pairs fix the horizon; a road edge only where they are too few (a lane bounded by a curb)
-    vps = vps[False] if len(vps[False]) >= 3 else vps[False] + vps[True]
+                vps.append(vp[1] / vp[2])
     if len(vps) >= 3:
         v_h = float(np.median(vps))
         margin = f * math.tan(math.radians(1.0))  # the horizon may sit 1 deg higher elsewhere

@@ -5,11 +5,12 @@ well-trained PV lane detection model"; bddmap ships this one): a row-adaptive
 ridge filter (a bright stripe about as wide as a painted marking, darker on both
 sides) on the road rows of a downscaled grey frame, sub-pixel ridge centres, then
 sequential RANSAC line fits on each side of the image centre and a quadratic
-refinement.  A side without a painted ego line (an urban lane bounded by a curb,
-a road without edge lines) takes the road's edge instead: the innermost straight
-step from the asphalt to brighter ground (a curb, a sidewalk, a light shoulder),
-found the same way on a step filter (type ``"boundary"``).  Any pair of lines
-parallel to the lane serves the calibration's geometry.  It returns image-pixel polylines with a confidence
+refinement.  When one side has a painted ego line and the other none (an urban
+lane bounded by a curb, a road without edge lines), that side takes the road's
+edge instead: the best-supported straight step from the asphalt up to brighter
+ground (a curb, a sidewalk, a light shoulder), found by the same RANSAC on a step
+filter (type ``"boundary"``).  Any pair of lines parallel to the lane serves the
+calibration's geometry.  It returns image-pixel polylines with a confidence
 (:class:`bddmap.calibration.lanes.FrameLanes`), and marks the ego vehicle's left
 and right lines.  Conventions as in :mod:`bddmap.calibration.lanes`.
 
@@ -208,7 +209,7 @@ class LaneDetector:
             fits += self._vp_pass(pts, w, used, fits, vp)
         lanes = self._assemble(int(index), fits, vp)
         missing = [s for s, ln in zip((-1.0, 1.0), lanes.ego_lines()) if ln is None] if self.cfg.road_edges else []
-        if not missing:
+        if len(missing) != 1:  # the road's edge pairs with a painted line: a road without paint stays without
             return lanes
         # the asphalt's grey: the bottom third of the road rows, the middle fifth of the columns
         road = float(np.median(gray[2 * self.rows // 3 :, 2 * self.ww // 5 : 3 * self.ww // 5]))

@@ -263,7 +263,9 @@ def _key_frames(pairs, read: _Candidates, K, fps: float, trajectory, cfg: Calibr
     estimates = select_key_frames(painted, K, fps, trajectory, cfg, counts)
     if len(estimates) < cfg.min_key_frames and len(painted) < len(pairs):
         counts["road_edge_pairs"] = len(pairs) - len(painted)
-        with_edges = select_key_frames(pairs, K, fps, trajectory, cfg, counts)
+        edge_counts: dict = {}
+        with_edges = select_key_frames(pairs, K, fps, trajectory, cfg, edge_counts)
+        counts.update({f"road_edge_{k}": v for k, v in edge_counts.items()})
         if _agree(estimates, with_edges, cfg):
             estimates = with_edges
         else:  # a road edge that is not parallel to the painted lines (a shadow, a junction): not used
@@ -428,11 +430,8 @@ def _check_scale(cal: Calibration, sampler, read: _Candidates, trajectory, cfg: 
     else:  # the lane-width prior's height: prior / BEV lane width at height 1
         h_ref, source = cfg.lane_width * cal.camera_height / float(cal.residuals["lane_width_m"]), "lane_width"
     head = {"height": round(h_ref, 4), "height_source": source}
-    edge = source == "lane_width" and road_edge_lane(cal.key_frames)
-    if not sc.enabled or sampler is None or trajectory is None or not math.isfinite(h_ref) or edge:
-        why = ("off" if not sc.enabled else "no GPS trajectory to compare with" if trajectory is None
-               else "no frames decoded (lanes file)" if sampler is None or not math.isfinite(h_ref)
-               else "the ego lane is bounded by a road edge: its width is no lane's (give --height to check)")
+    if not sc.enabled or sampler is None or trajectory is None or not math.isfinite(h_ref):
+        why = "off" if not sc.enabled else "no GPS trajectory to compare with" if trajectory is None else "no frames decoded (lanes file)"
         return replace(cal, quality={**cal.quality,
                                      "gps_to_visual_speed": {**head, "pairs": 0, "median": None, "agrees": None, "why": why}})
     hood_rows = 0 if cal.hood_v is None else cal.height_px - int(cal.hood_v)
@@ -440,6 +439,9 @@ def _check_scale(cal: Calibration, sampler, read: _Candidates, trajectory, cfg: 
     rec, lag = scale_check(sampler, trajectory, read.n_frames, cal.K, T, (cal.width, cal.height_px), hood_rows,
                            have=read.frames, config=sc, quiet=quiet)
     rec = {**head, **rec}
+    if source == "lane_width" and road_edge_lane(cal.key_frames):  # the lag holds (the ratio divides out)
+        rec = {**head, "pairs": rec["pairs"], "median": None, "agrees": None,
+               "why": "the ego lane is bounded by a road edge: its width is no lane's (give --height to check)"}
     lag["applied_s"] = float(trajectory.report.get("gps_lag_s", 0.0))  # the --gps-lag the trajectory was built with
     cal = replace(cal, quality={**cal.quality, "gps_to_visual_speed": rec, "gps_lag": lag})
     if cfg.strict and rec["agrees"] is False:

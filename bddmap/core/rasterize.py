@@ -98,7 +98,8 @@ _SHIFT = 4  # fractional bits of the footprint polygons (cv2.fillPoly)
 
 @dataclass(frozen=True)
 class RasterStyle:
-    """How elements become masks (defaults = HDMapNet)."""
+    """How elements become masks (defaults: HDMapNet's widths, crossings and overlap filter; lines as exact
+    bands, ``subpixel=False`` for HDMapNet's own snapped drawing)."""
 
     thickness: int = 5  # line width in cells of the target grid (HDMapNet: 5 at 0.15 m = 0.75 m)
     ped_crossing: str = "outline"  # "outline" (boundary ring) | "edges" (two longest edges) | "filled"
@@ -216,9 +217,12 @@ def _scanfill(shape, polys) -> np.ndarray:
     v = lo[e] + (np.arange(len(e)) - np.repeat(np.cumsum(n) - n, n))
     x = p0[e, 0] + (v - p0[e, 1]) * (p1[e, 0] - p0[e, 0]) / dy[e]
     u = np.clip(np.floor(x) + 1, 0, cols).astype(np.int64)  # the winding changes from this cell on
-    diff = np.bincount(v * (cols + 1) + u, weights=np.sign(dy[e]), minlength=rows * (cols + 1))
-    winding = np.cumsum(diff.reshape(rows, cols + 1), axis=1)[:, :cols]
-    return np.abs(winding) > 0.5
+    idx = v * (cols + 1) + u
+    up = dy[e] > 0
+    diff = (np.bincount(idx[up], minlength=rows * (cols + 1)).astype(np.int32)
+            - np.bincount(idx[~up], minlength=rows * (cols + 1)).astype(np.int32))
+    winding = np.cumsum(diff.reshape(rows, cols + 1), axis=1, dtype=np.int32)[:, :cols]
+    return winding != 0
 
 
 def _draw(shape, line_parts, fill_parts, thickness: int, subpixel: bool, fill_margin: int = 0) -> np.ndarray:

@@ -76,8 +76,8 @@ class MaxPool3x3(nn.Module):
     """``nn.MaxPool2d(3, stride=1, padding=1)`` with a fast inference path.
 
     Without autograd it takes the maximum of shifted views, in place (about
-    10x faster than ``max_pool2d`` on contiguous CPU tensors and 1.6x on
-    channels-last ones, identical values); with autograd it calls
+    10x faster than ``max_pool2d`` on contiguous CPU tensors, and no slower on
+    channels-last ones; identical values); with autograd it calls
     ``F.max_pool2d``, whose backward is the faster one.
     """
 
@@ -211,9 +211,9 @@ class HomoGridFusion(nn.Module):
     CELL_CHUNK = 8192
 
     def _per_cell(self, x: torch.Tensor) -> torch.Tensor:
-        """The two BiLSTM blocks on cells (N, S, C) -> (N, n_out); in chunks of :attr:`CELL_CHUNK`
-        cells when nothing needs gradients (every cell is independent: the same values)."""
-        if torch.is_grad_enabled() or x.shape[0] <= self.CELL_CHUNK:
+        """The two BiLSTM blocks on cells (N, S, C) -> (N, n_out); on the CPU in chunks of
+        :attr:`CELL_CHUNK` cells when nothing needs gradients (every cell is independent: the same values)."""
+        if torch.is_grad_enabled() or x.device.type != "cpu" or x.shape[0] <= self.CELL_CHUNK:
             return self.block2(torch.relu(self.block1(x)))
         return torch.cat([self.block2(torch.relu(self.block1(c))) for c in x.split(self.CELL_CHUNK)])
 
