@@ -112,8 +112,8 @@ def drive(c: LineString, step: float = 1.0) -> np.ndarray:
     """(N, 3) poses every ``step`` m along the lane right of the centreline (0.875 m off it), heading along it."""
     lane = shapely.offset_curve(c, -0.875)
     s = np.arange(0.0, lane.length - 1.0, step)
-    xy = np.array([lane.interpolate(d).coords[0] for d in s])
-    ahead = np.array([lane.interpolate(d + 0.5).coords[0] for d in s])
+    xy = shapely.get_coordinates(shapely.line_interpolate_point(lane, s))
+    ahead = shapely.get_coordinates(shapely.line_interpolate_point(lane, s + 0.5))
     yaw = np.arctan2(ahead[:, 1] - xy[:, 1], ahead[:, 0] - xy[:, 0])
     return np.column_stack([xy, yaw])
 

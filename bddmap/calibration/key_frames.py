@@ -69,21 +69,27 @@ def _line_pair(frame: FrameLanes, size, cfg: CalibrationConfig, counts: dict):
     reason; a pair with the road's edge counts as ``no_line_pair`` of painted lines, and its own reasons
     under ``road_edge_...``)."""
     pair = ego_pair(frame, size, cfg.min_line_confidence)
-    if pair is None or any(ln.type == "boundary" for ln in pair):
+    edge = pair is not None and has_road_edge(pair)
+    if pair is None or edge:
         counts["no_line_pair"] = counts.get("no_line_pair", 0) + 1
     if pair is None:
         return None
-    if any(ln.type == "boundary" for ln in pair):
-        edge_counts: dict = {}
-        p = _line_pair_checks(pair, size, cfg, edge_counts)
-        for k, v in edge_counts.items():
-            counts[f"road_edge_{k}"] = counts.get(f"road_edge_{k}", 0) + v
-        return p
-    return _line_pair_checks(pair, size, cfg, counts)
+    if not edge:
+        return _line_pair_checks(pair, size, cfg, counts, False)
+    edge_counts: dict = {}
+    p = _line_pair_checks(pair, size, cfg, edge_counts, True)
+    for k, v in edge_counts.items():
+        counts[f"road_edge_{k}"] = counts.get(f"road_edge_{k}", 0) + v
+    return p
 
 
-def _line_pair_checks(pair, size, cfg: CalibrationConfig, counts: dict):
-    """:func:`_line_pair`'s checks of one pair of lines."""
+def has_road_edge(pair) -> bool:
+    """Whether a line of the pair is the road's edge (a curb, a shoulder: type ``boundary``), not paint."""
+    return any(ln.type == "boundary" for ln in pair)
+
+
+def _line_pair_checks(pair, size, cfg: CalibrationConfig, counts: dict, edge: bool):
+    """:func:`_line_pair`'s checks of one pair of lines (``edge``: :func:`has_road_edge`)."""
     W, H = size
     lines = []
     sag_max = cfg.max_sagitta_px * W / 1280.0
@@ -123,7 +129,6 @@ def _line_pair_checks(pair, size, cfg: CalibrationConfig, counts: dict):
     lateral = ((ub_l + ub_r) / 2.0 - u_vp) / (ub_r - ub_l)  # lane widths, ~ -(offset of the car)
     width_ratio = (ub_r - ub_l) / (vb - v_vp)  # ~ lane width / camera height
     conf = min(pair[0].confidence, pair[1].confidence)
-    edge = any(ln.type == "boundary" for ln in pair)  # a road edge (curb, shoulder) instead of paint
     return ll, lr, conf, lateral, width_ratio, edge
 
 
@@ -172,7 +177,7 @@ def _first_detector(first, size, f: float, cfg: CalibrationConfig, hood_v, consi
         fl = det.detect(im, j)
         consider(fl)
         pair = ego_pair(fl, size, cfg.min_line_confidence)
-        if pair is not None and not any(ln.type == "boundary" for ln in pair):  # painted pairs fix the horizon
+        if pair is not None and not has_road_edge(pair):  # painted pairs fix the horizon
             ll, _, _ = fit_image_line(np.asarray(pair[0].points))
             lr, _, _ = fit_image_line(np.asarray(pair[1].points))
             vp = np.cross(ll, lr)

@@ -150,11 +150,11 @@ class LaneDetector:
         """Sub-pixel ridge centres: (u, v) full-size pixels (N, 2) and weights (N,)."""
         return self._peaks(self.ridge(frame, gray), self.cfg.min_contrast)
 
-    def step(self, gray: np.ndarray, sign: float, floor: float | None = None) -> np.ndarray:
+    def step(self, gray: np.ndarray, sign: float, floor: float) -> np.ndarray:
         """Road-edge response (rows, work_width) float32 for lines on side ``sign`` (-1 left, +1 right):
         the mean grey of a box just outside (away from the image centre) less that of a box just inside,
-        each twice a marking's width, so a step from the asphalt up to a curb or sidewalk peaks at the step.
-        With ``floor``, 0 where the outside is darker than it (a shadow's edge rises only to the asphalt)."""
+        each twice a marking's width, so a step from the asphalt up to a curb or sidewalk peaks at the step;
+        0 where the outside is darker than ``floor`` (a shadow's edge rises only to the asphalt)."""
         resp = np.zeros_like(gray)
         W = self.ww
         for r0, r1, half, _m in self._bands:
@@ -164,7 +164,7 @@ class LaneDetector:
             if W <= 2 * d:
                 continue
             out, inn = (box[:, 2 * d :], box[:, : W - 2 * d]) if sign > 0 else (box[:, : W - 2 * d], box[:, 2 * d :])
-            resp[r0:r1, d : W - d] = np.where(out >= floor, out - inn, 0.0) if floor is not None else out - inn
+            resp[r0:r1, d : W - d] = np.where(out >= floor, out - inn, 0.0)
         return resp
 
     def _peaks(self, resp: np.ndarray, min_contrast: float):
@@ -211,11 +211,11 @@ class LaneDetector:
         missing = [s for s, ln in zip((-1.0, 1.0), lanes.ego_lines()) if ln is None] if self.cfg.road_edges else []
         if len(missing) != 1:  # the road's edge pairs with a painted line: a road without paint stays without
             return lanes
+        sign = missing[0]  # the road's edge where no painted ego line is: the best-supported step line
         # the asphalt's grey: the bottom third of the road rows, the middle fifth of the columns
         road = float(np.median(gray[2 * self.rows // 3 :, 2 * self.ww // 5 : 3 * self.ww // 5]))
-        for sign in missing:  # the road's edge where no painted ego line is: the best-supported step line
-            ep, ew = self._peaks(self.step(gray, sign, road + self.cfg.min_edge_contrast), self.cfg.min_edge_contrast)
-            fits += [f + ("boundary",) for f in self._fit_side(ep, ew, sign, rng, np.zeros(len(ep), bool))[:1]]
+        ep, ew = self._peaks(self.step(gray, sign, road + self.cfg.min_edge_contrast), self.cfg.min_edge_contrast)
+        fits += [f + ("boundary",) for f in self._fit_side(ep, ew, sign, rng, np.zeros(len(ep), bool), max_lines=1)]
         return self._assemble(int(index), fits, vp)
 
     def _vanishing_point(self, fits):
@@ -232,8 +232,9 @@ class LaneDetector:
         dv_vp = (qr[0] - ql[0]) / (ql[1] - qr[1])  # straight parts' intersection
         return float(ql[0] + ql[1] * dv_vp), float(self.horizon_v + dv_vp)
 
-    def _fit_side(self, pts, w, sign, rng, used):
-        """Sequential RANSAC of lines u = a + b (v - v_h) with sign(b) = sign.
+    def _fit_side(self, pts, w, sign, rng, used, max_lines: int | None = None):
+        """Sequential RANSAC of lines u = a + b (v - v_h) with sign(b) = sign, the best-supported first,
+        in ``max_lines_per_side`` rounds; it stops at ``max_lines`` accepted lines when given.
 
         ``used`` (N,) bool is updated with the points the accepted lines took.
         """
@@ -245,6 +246,8 @@ class LaneDetector:
         out = []
         tol_full = cfg.inlier_tol_px / self.s
         for _ in range(cfg.max_lines_per_side):
+            if max_lines is not None and len(out) >= max_lines:
+                break
             n = len(idx)
             if n < cfg.min_rows:
                 break
