@@ -4,6 +4,7 @@ known markings, a road without markings."""
 import json
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 from shapely.geometry import LineString
@@ -260,3 +261,98 @@ def test_simplification_keeps_every_line_within_its_tolerance(truth_clip, tmp_pa
         assert d.hausdorff_distance(e.geometry) <= 0.1 + 1e-9
         assert e.geometry.coords[0] == d.coords[0] and e.geometry.coords[-1] == d.coords[-1]
     assert vertices_per_100m(list(light.elements)) < 0.5 * vertices_per_100m(list(dense.elements))
+
+
+# --------------------------------------------------------------------------- the asphalt's edge
+def _edge_scene(edge_y: float, shadow: bool, step: float = 30.0, seed: int = 0):
+    """Fine rasters (0.1 m) of a straight road edge at world y = ``edge_y`` (asphalt below, a
+    lighter shoulder above, textured), optionally a 3 m shadow over the edge at x = 20 m that
+    darkens both sides to asphalt grey; the coarse road mask (0.2 m) of a threshold between the
+    two, as the vectorizer makes it (its outline quantized, bulging into the shadow)."""
+    from bddmap.core.geometry import PixelmapGrid
+
+    rng = np.random.default_rng(seed)
+    g = PixelmapGrid(x0=0.0, y0=6.0, resolution=0.1, width=400, height=120)  # x 0..40, y 6..-6
+    x = g.x0 + g.resolution * np.arange(g.width)
+    y = g.y0 - g.resolution * np.arange(g.height)
+    X, Y = np.meshgrid(x, y)
+    # the share of each 0.1 m cell above the edge (an area-averaged step, as the views blur it)
+    frac = np.clip((Y + 0.05 - edge_y) / 0.1, 0.0, 1.0)
+    bg = 85.0 + step * frac + rng.normal(0.0, 4.0, X.shape)
+    if shadow:
+        bg = np.where(np.hypot(X - 20.0, Y - edge_y) < 1.5, 0.72 * bg, bg)
+    d = {"seen": np.ones(X.shape, np.uint8), "bg": np.clip(bg, 0, 255).astype(np.uint8),
+         "chroma": np.full(X.shape, 3, np.uint8)}
+    fr = 2
+    gc = PixelmapGrid(x0=g.x0 + (fr - 1) * g.resolution / 2, y0=g.y0 - (fr - 1) * g.resolution / 2,
+                      resolution=0.2, width=200, height=60)
+    coarse = cv2.resize(bg.astype(np.float32), (gc.width, gc.height), interpolation=cv2.INTER_AREA)
+    road = (coarse < 85.0 + step / 2).astype(np.uint8)
+    return d, g, road, gc
+
+
+def _outline(road, gc):
+    """The mask's top edge per column (world), as the road outline gives it."""
+    from bddmap.elements.polyline import cells_to_world
+
+    cols = np.arange(road.shape[1])
+    rows = np.array([np.argmax(road[:, c] > 0) for c in cols], float) - 0.5  # between cells
+    return cells_to_world(gc, rows, cols)
+
+
+@pytest.mark.parametrize("edge_y", [0.0, 0.37, -0.52])
+def test_refine_edge_finds_the_asphalt_edge_to_a_few_centimetres(edge_y):
+    from bddmap.elements.road import refine_edge
+
+    d, g, road, gc = _edge_scene(edge_y, shadow=True)
+    line = _outline(road, gc)[5:-5]
+    coarse_err = np.abs(line[:, 1] - edge_y)
+    out, moved = refine_edge(line, d, g, road, gc, ElementsConfig())
+    assert moved
+    err = np.abs(out[:, 1] - edge_y)
+    assert np.median(err) < 0.03, np.median(err)
+    # in the shadow the shadow's own rim is a step too: the edge stays within 0.2 m there
+    assert err[np.abs(out[:, 0] - 20.0) > 2.5].max() < 0.05 and err.max() < 0.2, err.max()
+    # the coarse outline is quantized to its 0.2 m cells and bulges into the shadow
+    assert coarse_err.max() > 1.0 and np.median(coarse_err) > 2 * np.median(err)
+
+
+def test_refine_edge_keeps_the_outline_where_the_ground_shows_no_edge():
+    from bddmap.elements.road import refine_edge
+
+    d, g, road, gc = _edge_scene(0.37, shadow=False, step=30.0)
+    line = _outline(road, gc)[5:-5]
+    d["bg"][:] = 90  # the rasters show no step at all: nothing to move onto
+    out, moved = refine_edge(line, d, g, road, gc, ElementsConfig())
+    assert not moved and out is line
+    _, moved = refine_edge(line, *_edge_scene(0.37, shadow=False)[:2], road, gc, ElementsConfig(edge_reach=0.0))
+    assert not moved  # edge_reach 0: off
+
+
+def test_refine_crossing_puts_its_sides_on_the_stripes_edges():
+    """Six 0.5 m stripes 3 m long, 0.5 m apart, blurred as the views blur them: a rectangle 0.25 m
+    too large on every side (what a low paint threshold gives) is moved onto the stripes' edges."""
+    from scipy.ndimage import gaussian_filter
+    from shapely.geometry import Polygon
+
+    from bddmap.core.geometry import PixelmapGrid
+    from bddmap.elements.crossings import refine_crossing
+
+    g = PixelmapGrid(x0=-5.0, y0=5.0, resolution=0.1, width=100, height=100)
+    fine = 10  # coverage computed on 0.01 m samples, averaged into the 0.1 m cells
+    xs = g.x0 + g.resolution * (np.arange(g.width * fine) + 0.5) / fine - g.resolution / 2
+    ys = g.y0 - g.resolution * (np.arange(g.height * fine) + 0.5) / fine + g.resolution / 2
+    X, Y = np.meshgrid(xs, ys)
+    x0 = -2.73  # the first stripe's left edge: off the cell grid
+    cover = ((X - x0) % 1.0 < 0.5) & (X >= x0) & (X <= x0 + 5.5) & (np.abs(Y - 0.31) <= 1.5)
+    cell = cover.reshape(g.height, fine, g.width, fine).mean(axis=(1, 3))
+    grey = gaussian_filter(70.0 + 130.0 * cell, 1.0)
+    d = {"seen": np.ones(cell.shape, np.uint8), "gray": np.clip(grey, 0, 255).astype(np.uint8)}
+    a0, a1, b0, b1 = x0, x0 + 5.5, 0.31 - 1.5, 0.31 + 1.5
+    big = Polygon([(a0 - 0.25, b0 - 0.25), (a1 + 0.25, b0 - 0.25), (a1 + 0.25, b1 + 0.25), (a0 - 0.25, b1 + 0.25)])
+    out = refine_crossing(big, np.array([0.0, 1.0]), d, g)
+    minx, miny, maxx, maxy = out.bounds
+    assert np.allclose([minx, maxx, miny, maxy], [a0, a1, b0, b1], atol=0.06), out.bounds
+    # no contrast (the stripes unseen): the rectangle stays as it was
+    d["seen"][:] = 0
+    assert refine_crossing(big, np.array([0.0, 1.0]), d, g).equals(big)

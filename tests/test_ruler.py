@@ -83,3 +83,20 @@ def test_bad_input_ends_in_one_clear_line(tmp_path):
     with pytest.raises(InputError, match="no pixelmap.json") as e:
         measure_clip(clip, tmp_path / "truth")
     assert "\n" not in str(e.value) and str(clip.root) in str(e.value)
+
+
+def test_a_partial_or_broken_line_is_extended_not_redrawn():
+    truth = [LineString([(0, 0), (60, 0)])]
+    half = edit_cost([LineString([(0, 0.05), (30, 0.05)])], truth)
+    assert half == {"moved": 0, "added": 1, "deleted": 0, "drawn": 0, "cost": 1, "scratch": 2}  # its far end added
+    broken = edit_cost([LineString([(0, 0), (25, 0)]), LineString([(28, 0), (60, 0)])], truth)
+    assert broken["deleted"] == 1 and broken["drawn"] == 0 and broken["cost"] == 2  # one piece deleted, the other extended
+    off = edit_cost([LineString([(0, 3), (30, 3)])], truth)  # 3 m away: along no truth
+    assert off["deleted"] == 1 and off["drawn"] == 2
+
+
+def test_a_reviewer_redraws_what_would_take_longer_to_edit():
+    truth = [LineString([(0, 0), (60, 0)])]  # drawn in 2 clicks
+    zigzag = LineString([(x, 0.5 * (-1) ** k) for k, x in enumerate(range(0, 61, 5))])  # 13 vertices 0.5 m off
+    cost = edit_cost([zigzag], truth)
+    assert cost == {"moved": 0, "added": 0, "deleted": 1, "drawn": 2, "cost": 3, "scratch": 2}

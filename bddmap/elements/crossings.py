@@ -1,14 +1,17 @@
-"""Pedestrian crossings of the vectorization: groups of parallel wide paint stripes -> rectangles."""
+"""Pedestrian crossings of the vectorization: groups of parallel wide paint stripes -> rectangles,
+their sides moved to where the paint's share falls to half its level inside the crossing."""
 
 from __future__ import annotations
 
 import math
+import warnings
 
 import cv2
 import numpy as np
 from shapely.geometry import Polygon
 
 from .pieces import DisjointSets
+from .polyline import world_to_cells
 
 
 def _oriented(p: dict):
@@ -27,8 +30,78 @@ def _stripe_corners(p: dict) -> np.ndarray:
     return np.vstack([a + h * n, a - h * n, b + h * n, b - h * n])
 
 
-def find_crossings(pieces: list[dict], cfg) -> tuple[list[Polygon], set[int]]:
-    """Groups of parallel wide stripes -> crossing rectangles; returns (polygons, piece indices used)."""
+def _half_level(prof: np.ndarray, pos: np.ndarray, start: float, stop: float, level: float) -> float | None:
+    """Where ``prof`` (sampled at increasing ``pos``) first crosses ``level`` going from ``start``
+    to ``stop`` (linear interpolation between samples); None if it does not."""
+    order = np.nonzero((pos >= min(start, stop)) & (pos <= max(start, stop)))[0]
+    if stop < start:
+        order = order[::-1]
+    inside = prof[order[0]] >= level if len(order) else False
+    for a, b in zip(order[:-1], order[1:]):
+        pa, pb = prof[a], prof[b]
+        if not (np.isfinite(pa) and np.isfinite(pb)):
+            return None
+        if (pb >= level) != inside:
+            w = (level - pa) / (pb - pa) if pb != pa else 0.5
+            return float(pos[a] + w * (pos[b] - pos[a]))
+    return None
+
+
+def refine_crossing(poly: Polygon, along: np.ndarray, d: dict, g, margin: float = 0.6, step: float = 0.05,
+                    key: str = "gray", min_contrast: float = 20.0) -> Polygon:
+    """The crossing rectangle ``poly`` with its sides where the paint's share (``d["paint"]``, on
+    grid ``g``) falls to half its level inside: the stripes' ends (``along``: the stripes'
+    direction) at half the mean share across the crossing, the outer stripes' edges at half the
+    stripes' peak share.  The stripes' pieces are cut at ``paint_ratio`` (about a third), which
+    puts every side of the blurred paint some 0.1-0.3 m too far out; a side with no clear half
+    level within ``margin`` of it stays."""
+    box = np.asarray(poly.exterior.coords)[:4]
+    ctr = box.mean(axis=0)
+    v = along / max(np.hypot(*along), 1e-9)
+    u = np.array([-v[1], v[0]])
+    su, sv = (box - ctr) @ u, (box - ctr) @ v
+    A0, A1, B0, B1 = su.min(), su.max(), sv.min(), sv.max()
+    ss = np.arange(A0 - margin, A1 + margin + step / 2, step)
+    tt = np.arange(B0 - margin, B1 + margin + step / 2, step)
+    P = ctr + ss[None, :, None] * u + tt[:, None, None] * v  # (T, S, 2)
+    c = world_to_cells(g, P.reshape(-1, 2)).astype(np.float32).reshape(P.shape)
+    mx, my = np.ascontiguousarray(c[..., 0]), np.ascontiguousarray(c[..., 1])
+    seen = cv2.remap((d["seen"] > 0).astype(np.float32), mx, my, cv2.INTER_LINEAR, borderValue=0.0)
+    grey = cv2.remap(d[key].astype(np.float32), mx, my, cv2.INTER_LINEAR, borderValue=0.0)
+    grey[seen < 0.99] = np.nan
+    in_s = (ss >= A0) & (ss <= A1)
+    in_t = (tt >= B0 + 0.4) & (tt <= B1 - 0.4)
+    out_s = (ss < A0 - 0.3) | (ss > A1 + 0.3)
+    out_t = (tt < B0 - 0.3) | (tt > B1 + 0.3)
+    ext = [A0, A1, B0, B1]
+    with warnings.catch_warnings():  # unseen rows / columns: all NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        p_t = np.nanmean(grey[:, in_s], axis=1)  # along the stripes: stripes and gaps averaged
+        p_s = np.nanmean(grey[in_t], axis=0)  # across them: stripe, gap, stripe ...
+        hi_t, lo_t = np.nanmedian(p_t[in_t]), np.nanmedian(p_t[out_t])
+        hi_s, lo_s = np.nanpercentile(p_s[in_s], 90), np.nanmedian(p_s[out_s])
+    if np.isfinite(hi_s) and np.isfinite(lo_s) and hi_s - lo_s > min_contrast:
+        for k, (start, stop) in enumerate(((A0 - margin, A0 + margin), (A1 + margin, A1 - margin))):
+            x = _half_level(p_s, ss, start, stop, (hi_s + lo_s) / 2)
+            if x is not None:
+                ext[k] = x
+    if np.isfinite(hi_t) and np.isfinite(lo_t) and hi_t - lo_t > min_contrast / 2:
+        for k, (start, stop) in enumerate(((B0 + margin, B0 - margin), (B1 - margin, B1 + margin))):
+            x = _half_level(p_t, tt, start, stop, (hi_t + lo_t) / 2)
+            if x is not None:
+                ext[2 + k] = x
+    a0, a1, b0, b1 = ext
+    if a1 - a0 < 0.5 or b1 - b0 < 0.5:
+        return poly
+    corners = [ctr + a * u + b * v for a, b in ((a0, b0), (a1, b0), (a1, b1), (a0, b1))]
+    out = Polygon(corners)
+    return out if out.is_valid else poly
+
+
+def find_crossings(pieces: list[dict], cfg, d: dict | None = None, g=None) -> tuple[list[Polygon], set[int]]:
+    """Groups of parallel wide stripes -> crossing rectangles; returns (polygons, piece indices used).
+    With the evidence rasters ``d`` on grid ``g`` each rectangle's sides are refined
+    (:func:`refine_crossing`)."""
     cand = [i for i, p in enumerate(pieces) if p["width"] >= cfg.stripe_min_width and 1.2 <= p["length"] <= 5.0]
     if len(cand) < cfg.min_stripes:
         return [], set()
@@ -57,6 +130,10 @@ def find_crossings(pieces: list[dict], cfg) -> tuple[list[Polygon], set[int]]:
         rect = cv2.minAreaRect(pts.astype(np.float32))
         box = cv2.boxPoints(rect).astype(float)
         poly = Polygon(box)
+        if d is not None and poly.is_valid:
+            dirs = np.array([info[i][1] for i in members])
+            dirs *= np.where(dirs @ dirs[0] < 0, -1.0, 1.0)[:, None]  # one sense
+            poly = refine_crossing(poly, dirs.mean(axis=0), d, g)
         if poly.is_valid and poly.area > 1.0:
             polys.append(poly)
             used.update(members)

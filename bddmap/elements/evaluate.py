@@ -23,6 +23,7 @@ the estimated trajectory; with true poses both agree exactly.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -153,12 +154,18 @@ def seen_area(clip: ClipDir, step: int = 4, simplify: float = 0.2, inset: float 
 def truth_in_area(truth: Annotation, area, min_length: float = 2.0, min_crossing_frac: float = 0.5) -> Annotation:
     """The true elements inside ``area``: lines cut to the area (each piece its own
     instance, pieces shorter than ``min_length`` m dropped), crossings kept when at
-    least ``min_crossing_frac`` of their area is inside."""
+    least ``min_crossing_frac`` of their area is inside, cut to the area (a reviewer draws
+    the part the map shows)."""
     out = []
     for e in truth.elements:
         g = e.geometry
         if isinstance(g, Polygon):
-            if g.area > 0 and g.intersection(area).area >= min_crossing_frac * g.area:
+            inside = g.intersection(area)
+            if g.area > 0 and inside.area >= min_crossing_frac * g.area:
+                if inside.area < g.area - 1e-9:
+                    part = max(getattr(inside, "geoms", [inside]), key=lambda p: p.area)
+                    if isinstance(part, Polygon) and part.is_valid:
+                        e = replace(e, geometry=part.simplify(0.02))
                 out.append(e)
             continue
         inter = g.intersection(area)

@@ -17,7 +17,7 @@ from shapely.ops import substring
 from ..core.geometry import PixelmapGrid
 from .pieces import link_pieces
 from .polyline import (arclen, cells_inside, cells_to_world, confidence, disk, extend_to_unseen, resample_polyline,
-                       sample_mask, smooth_polyline)
+                       sample_mask, smooth_polyline, world_to_cells)
 
 
 def coarsen(d: dict, paint: np.ndarray, grid, f: int):
@@ -237,19 +237,113 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.nonzero(d == 1)[0].tolist(), np.nonzero(d == -1)[0].tolist()))
 
 
-def boundary_elements(road: np.ndarray, seen_c: np.ndarray, gc, visited: np.ndarray, g, cfg, stats: dict) -> list:
+def _profiles(rasters: dict, grid, P: np.ndarray) -> dict:
+    """The rasters sampled bilinearly at the world points ``P`` (N, S, 2): {key: (N, S) float32},
+    NaN outside the raster."""
+    c = world_to_cells(grid, P.reshape(-1, 2)).astype(np.float32).reshape(P.shape)
+    mx, my = np.ascontiguousarray(c[..., 0]), np.ascontiguousarray(c[..., 1])
+    return {k: cv2.remap(np.ascontiguousarray(a, np.float32), mx, my, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan) for k, a in rasters.items()}
+
+
+def _best_path(score: np.ndarray, smoothness: float) -> np.ndarray:
+    """The offset index per station (N,) that maximises the summed ``score`` (N, S) minus
+    ``smoothness`` per offset step between neighbouring stations (dynamic programming)."""
+    N, S = score.shape
+    jump = smoothness * np.abs(np.arange(S)[:, None] - np.arange(S)[None, :])  # [to, from]
+    acc, back = score[0].copy(), np.zeros((N, S), np.int64)
+    for i in range(1, N):
+        m = acc[None, :] - jump
+        back[i] = np.argmax(m, axis=1)
+        acc = m[np.arange(S), back[i]] + score[i]
+    j = np.empty(N, np.int64)
+    j[-1] = int(np.argmax(acc))
+    for i in range(N - 1, 0, -1):
+        j[i - 1] = back[i, j[i]]
+    return j
+
+
+def refine_edge(line: np.ndarray, d: dict, g, road: np.ndarray, gc, cfg) -> tuple[np.ndarray, bool]:
+    """The road outline ``line`` (world, from the coarse ``road`` mask on ``gc``) moved onto the
+    asphalt's edge: per station every 0.5 m along a smoothed copy of it (Gaussian
+    ``edge_ref_sigma``), the strongest step of the ground away from the asphalt within
+    ``edge_reach`` across it, on the fine rasters ``d`` (grid ``g``).
+
+    The step at an offset is the mean over ``edge_window`` beyond it minus the mean over
+    ``edge_window`` before it of how far the ground departs from the asphalt next to it
+    (``|grey - asphalt| + 3 |chroma - asphalt chroma|``, the asphalt being the median of the
+    road side of the profile); the offsets are chosen together (dynamic programming, minus
+    ``edge_smoothness`` levels per 0.05 m between neighbouring stations), so a shadow over
+    the edge, where no step shows, is bridged instead of followed; stations whose step is
+    under ``edge_min_step`` levels take their neighbours' offset.  Returns (line, refined):
+    the line as given when the road side is unclear or too few stations show a step."""
+    q = smooth_polyline(line, cfg.edge_ref_sigma, 0.5)
+    if len(q) < 3 or cfg.edge_reach <= 0:
+        return line, False
+    t = np.gradient(q, axis=0)
+    t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
+    n = np.c_[-t[:, 1], t[:, 0]]
+    left, right = sample_mask(road, gc, q + 0.6 * n).mean(), sample_mask(road, gc, q - 0.6 * n).mean()
+    if abs(left - right) < 0.3:
+        return line, False
+    out_n = -n if left > right else n  # pointing off the road
+    step = 0.05
+    k = max(1, int(round(cfg.edge_window / step)))
+    offs = np.arange(-cfg.edge_reach - cfg.edge_window, cfg.edge_reach + cfg.edge_window + step / 2, step)
+    pr = _profiles({"seen": (d["seen"] > 0).astype(np.float32), "bg": d["bg"], "chroma": d["chroma"]}, g,
+                   q[:, None, :] + offs[None, :, None] * out_n[:, None, :])
+    bad = ~(pr["seen"] > 0.99)
+    bg, ch = np.where(bad, np.nan, pr["bg"]), np.where(bad, np.nan, pr["chroma"])
+    inner = offs <= -0.3
+    with np.errstate(all="ignore"):  # a station seen nowhere on the road side: all NaN
+        asph = np.nanmedian(bg[:, inner], axis=1)
+        asph_c = np.nanmedian(ch[:, inner], axis=1)
+    f = np.abs(bg - asph[:, None]) + 3.0 * np.abs(ch - asph_c[:, None])
+    ok = np.isfinite(f)
+    cs = np.c_[np.zeros(len(q)), np.cumsum(np.where(ok, f, 0.0), axis=1)]
+    cn = np.c_[np.zeros(len(q)), np.cumsum(ok, axis=1)]
+    idx = np.arange(k, len(offs) - k)  # candidate offsets: a full window either side
+    n_after, n_before = cn[:, idx + k + 1] - cn[:, idx + 1], cn[:, idx] - cn[:, idx - k]
+    after = (cs[:, idx + k + 1] - cs[:, idx + 1]) / np.maximum(n_after, 1)
+    before = (cs[:, idx] - cs[:, idx - k]) / np.maximum(n_before, 1)
+    valid = (n_after >= 0.8 * k) & (n_before >= 0.8 * k)
+    score = np.where(valid, after - before, 0.0)
+    j = _best_path(score, cfg.edge_smoothness)
+    rows = np.arange(len(q))
+    strong = valid[rows, j] & (score[rows, j] >= cfg.edge_min_step)
+    if strong.sum() < max(3, 0.3 * len(q)):
+        return line, False
+    # sub-step position: a parabola through the score around the chosen offset
+    jj = np.clip(j, 1, len(idx) - 2)
+    y0, y1, y2 = score[rows, jj - 1], score[rows, jj], score[rows, jj + 1]
+    den = y0 - 2.0 * y1 + y2
+    with np.errstate(all="ignore"):
+        sub = np.where((den < 0) & (jj == j), 0.5 * (y0 - y2) / den, 0.0)
+    o = offs[idx[j]] + np.clip(sub, -0.5, 0.5) * step
+    s = arclen(q)
+    o = np.interp(s, s[strong], o[strong])
+    return q + o[:, None] * out_n, True
+
+
+def boundary_elements(road: np.ndarray, seen_c: np.ndarray, gc, visited: np.ndarray, g, cfg, stats: dict,
+                      d: dict | None = None) -> list:
     """Boundary elements ``("boundary", LineString, attributes, confidence)`` of the road
     surface ``road`` (on grid ``gc``, its seen cells ``seen_c``): outline runs joined,
+    moved onto the asphalt's edge on the fine rasters ``d`` (grid ``g``; :func:`refine_edge`),
     carried on to the edge of the ``visited`` area (grid ``g``), smoothed; counts the
     runs in ``stats``."""
     runs = boundaries_from_road(road, seen_c, gc, cfg)
     stats["boundary_runs"] = len(runs)
-    elements = []
+    elements, refined = [], 0
     for b in join_boundaries(runs, cfg):
+        if d is not None:
+            b, moved = refine_edge(b, d, g, road, gc, cfg)
+            refined += moved
         b, _ = extend_to_unseen(b, visited, None, g, cfg.extend_boundary)
         line = smooth_polyline(b, cfg.smooth_sigma, cfg.vertex_spacing)
         L = float(arclen(line)[-1])
         if L < cfg.min_boundary_length:
             continue
         elements.append(("boundary", LineString(line), {"style": "road_edge", "length_m": round(L, 2)}, confidence(L, 0.8, 15.0)))
+    stats["boundaries_on_edge"] = refined
     return elements

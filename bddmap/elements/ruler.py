@@ -16,12 +16,16 @@ the GPS offset of the whole map would dominate every score).  Against that truth
   scratch (its Douglas-Peucker simplification at 0.1 m).  0: nothing to edit; 1: as much work as
   drawing it all; above 1: deleting and redrawing would be less work.
 
-``edit_cost`` per class: each pre-annotation is paired with the truth element of the smallest
-Chamfer distance (at most ``pair_distance``, one pre-annotation per truth, greedily by distance);
-in a pair, a pre-annotation vertex farther than ``tol`` from the truth must be moved (1 each), and a
-vertex of the simplified truth farther than ``tol`` from the pre-annotation must be added (1 each);
-an unpaired pre-annotation is deleted (1: one action removes a shape); an unpaired truth is drawn
-(its simplified vertices).
+``edit_cost`` per class: each pre-annotation belongs to the truth element it lies along -- the
+one of the smallest mean distance from the pre-annotation's points (sampled every 0.5 m) to the
+truth, at most ``pair_distance`` -- so a pre-annotation covering part of a truth line is edited
+(extended), not redrawn.  Of the pre-annotations of one truth the longest is kept and edited and
+the others (pieces of the same line) are deleted; in the kept one, a vertex farther than ``tol``
+from the truth must be moved (1 each), and a vertex of the simplified truth farther than ``tol``
+from it once moved must be added (1 each); a pre-annotation along no truth is deleted (1: one
+action removes a shape); a truth with no pre-annotation is drawn (its simplified vertices).  Where
+editing the kept one would take more than deleting it and drawing the truth, the reviewer does
+the latter, and so does the ruler.
 
 Convention: world metres of the clip's frame (``data_spec/frames.md``); annotations are
 ``bddmap.core.annotation.Annotation``.
@@ -38,7 +42,7 @@ from dataclasses import replace
 from ..core.annotation import CLASSES, Annotation, Element
 from ..core.clipdir import ClipDir
 from ..core.errors import InputError
-from ..metrics.vector import chamfer_ap, chamfer_matrix
+from ..metrics.vector import chamfer_ap
 from .evaluate import seen_area, truth_as_drawn, truth_in_area
 
 #: MapTR's Chamfer thresholds (m)
@@ -49,7 +53,7 @@ NEAR_M = 0.3
 EDIT_TOL_M = 0.2
 #: drawing the truth from scratch: its vertices after Douglas-Peucker at this tolerance
 SCRATCH_SIMPLIFY_M = 0.1
-#: a pre-annotation farther than this (Chamfer) from every truth of its class is deleted, not edited
+#: a pre-annotation farther than this (mean distance of its points) from every truth of its class is deleted
 PAIR_DISTANCE_M = 1.5
 
 
@@ -94,31 +98,39 @@ def _moved(g, target: LineString, tol: float):
 
 
 def _pairs(pred: list, truth: list, max_distance: float) -> list[tuple[int, int]]:
-    """Greedy one-to-one pairs (pred index, truth index) by Chamfer distance <= ``max_distance``."""
+    """(pred index, truth index) pairs: each truth with the longest of the pre-annotations that lie
+    along it (mean distance from the pre-annotation's points to it at most ``max_distance``, each
+    pre-annotation along its nearest truth); the other pre-annotations stay unpaired."""
     if not pred or not truth:
         return []
-    dist = chamfer_matrix([_line(g) for g in pred], [_line(g) for g in truth], max_distance=max_distance)
-    order = np.dstack(np.unravel_index(np.argsort(dist, axis=None), dist.shape))[0]
-    used_p, used_t, out = set(), set(), []
-    for i, j in order:
-        if dist[i, j] > max_distance:
-            break
-        if i not in used_p and j not in used_t:
-            used_p.add(int(i))
-            used_t.add(int(j))
-            out.append((int(i), int(j)))
-    return out
+    lines = [_line(g) for g in truth]
+    tree = shapely.STRtree(lines)
+    along: dict[int, list[int]] = {}
+    for i, g in enumerate(pred):
+        ln = _line(g)
+        near = tree.query(ln, predicate="dwithin", distance=float(max_distance))
+        if len(near) == 0:
+            continue
+        pts = shapely.line_interpolate_point(ln, np.linspace(0.0, ln.length, max(2, int(np.ceil(ln.length / 0.5)) + 1)))
+        d = [float(shapely.distance(pts, lines[j]).mean()) for j in near]
+        k = int(np.argmin(d))
+        if d[k] <= max_distance:
+            along.setdefault(int(near[k]), []).append(i)
+    return [(max(ps, key=lambda i: _line(pred[i]).length), j) for j, ps in sorted(along.items())]
 
 
 def edit_cost(pred: list, truth: list, tol: float = EDIT_TOL_M, pair_distance: float = PAIR_DISTANCE_M) -> dict:
     """The edits that turn the geometries ``pred`` into ``truth`` within ``tol`` (module docstring):
     ``{"moved", "added", "deleted", "drawn", "cost", "scratch"}`` (vertex counts; ``deleted`` shapes)."""
-    pairs = _pairs(pred, truth, pair_distance)
+    pairs = []
     moved = added = 0
-    for i, j in pairs:
+    for i, j in _pairs(pred, truth, pair_distance):
         m, edited = _moved(pred[i], _line(truth[j]), tol)
-        moved += m
-        added += _far(_vertices(truth[j].simplify(SCRATCH_SIMPLIFY_M, preserve_topology=True)), edited, tol)
+        a = _far(_vertices(truth[j].simplify(SCRATCH_SIMPLIFY_M, preserve_topology=True)), edited, tol)
+        if m + a > 1 + scratch_vertices(truth[j]):
+            continue  # deleting it and drawing the truth is less work: counted so below
+        moved, added = moved + m, added + a
+        pairs.append((i, j))
     paired_p, paired_t = {i for i, _ in pairs}, {j for _, j in pairs}
     deleted = len(pred) - len(paired_p)
     drawn = sum(scratch_vertices(truth[j]) for j in range(len(truth)) if j not in paired_t)

@@ -90,6 +90,11 @@ class ElementsConfig:
     min_boundary_length: float = 4.0  # m
     boundary_gap: float = 10.0  # m: outline pieces this close that continue each other are one boundary
     extend_boundary: float = 5.0  # m: like extend_solid, for boundaries
+    edge_reach: float = 1.0  # m: the asphalt's edge is looked for this far either side of the road's outline (0: off)
+    edge_window: float = 0.4  # m: the ground compared before / beyond each candidate edge
+    edge_ref_sigma: float = 3.0  # m: the outline smoothed by this before the search (bulges into shadows removed)
+    edge_smoothness: float = 8.0  # grey levels per 0.05 m the edge moves between stations 0.5 m apart
+    edge_min_step: float = 8.0  # grey levels: a weaker step takes its neighbours' offset
     # ---- crossings
     stripe_min_width: float = 0.3  # m: paint pieces at least this wide are crossing stripes
     min_stripes: int = 3  # a crossing has at least this many stripes

@@ -16,7 +16,8 @@ documented in ``data_spec/elements.md``; in short:
    solid lines (shadows on the sidewalk look like asphalt);
 5. dividers: chains inside the road, doubles merged, style / colour measured, ends
    carried on to the edge of the seen area (:func:`extend_to_unseen`);
-6. boundaries: the road's outline where its outside was seen (:func:`boundaries_from_road`);
+6. boundaries: the road's outline where its outside was seen (:func:`boundaries_from_road`),
+   moved onto the strongest step of the ground across it (:func:`refine_edge`: the asphalt's edge);
 7. every line smoothed along its arc length and resampled every ``vertex_spacing`` m, then
    Douglas-Peucker simplified to ``simplify_tolerance`` (0.1 m): a straight line keeps its ends.
 
@@ -104,7 +105,7 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
     _, pieces = paint_pieces(ras.paint, ras.g, max(2, int(round(cfg.min_piece_length * 0.1 / (res * res)))))
     pieces = [p for p in pieces if p["length"] >= cfg.min_piece_length]
     stats["pieces"] = len(pieces)
-    crossings, used = find_crossings(pieces, cfg)
+    crossings, used = find_crossings(pieces, cfg, ras.d, ras.g)
     line_pieces = [p for i, p in enumerate(pieces) if i not in used]
     items = divider_chains(line_pieces, ras.d, crossings, res, cfg)
     road = _road(ras, items, crossings, cfg, stats)
@@ -113,7 +114,7 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
     dividers, stats["divider_ends_extended"] = divider_elements(merge_doubles(kept, cfg), ras.d, ras.g, visited,
                                                                 crossings, cfg)
     elements = dividers + _crossing_elements(crossings)
-    elements += boundary_elements(road, ras.dc["seen"] > 0, ras.gc, visited, ras.g, cfg, stats)
+    elements += boundary_elements(road, ras.dc["seen"] > 0, ras.gc, visited, ras.g, cfg, stats, ras.d)
     out = [Element(id=f"e{i:04d}", cls=c, geometry=geom, attributes=a, confidence=round(conf, 4))
            for i, (c, geom, a, conf) in enumerate(elements)]
     return _simplified(out, cfg.simplify_tolerance, stats), stats
