@@ -356,3 +356,29 @@ def test_refine_crossing_puts_its_sides_on_the_stripes_edges():
     # no contrast (the stripes unseen): the rectangle stays as it was
     d["seen"][:] = 0
     assert refine_crossing(big, np.array([0.0, 1.0]), d, g).equals(big)
+
+
+def test_the_paint_test_uses_the_near_views_where_there_are_enough():
+    """Three near views see no paint, three far ones (pose error) do: the near ones decide; a cell
+    with too few near views is decided by every view."""
+    g = EvidenceGrid(0.1, tile=16)
+    one = np.ones((1, 2), bool)
+    f32 = np.zeros((1, 2), np.float32)
+    near_only_first = np.array([[True, False]])
+    for k in range(6):
+        near = k < 3
+        g.add(FrameEvidence(0, 0, one, one & (not near), ~one, f32 + 80, f32, f32 + 90,
+                            near_only_first if near else ~one))
+    d = g.dense(min_visits=3)
+    assert d["paint"][0, 0] == 0  # 3 near views, none painted
+    assert d["paint"][0, 1] == 128  # no near view: 3 of 6 views painted
+
+
+def test_near_cells_are_measured_along_the_heading():
+    from bddmap.elements.detect import _near
+
+    # cells of 1 m from row 0 / col 0: centres at x = 0.5, 1.5 ..., y = -0.5, -1.5 ...
+    m = _near((1, 20), 0, 0, 1.0, (0.0, -0.5, 0.0), 12.0)  # heading east along the row
+    assert m[0].tolist() == [True] * 12 + [False] * 8
+    m = _near((20, 1), 0, 0, 1.0, (0.5, 0.0, -np.pi / 2), 5.0)  # heading south down the column
+    assert m[:, 0].tolist() == [True] * 5 + [False] * 15

@@ -21,7 +21,11 @@ evidence lies exactly on ``pixelmap.png``), and three things are measured per pi
 The patch is pooled by ``acc_resolution / det_resolution`` (2) into the cells of an
 :class:`EvidenceGrid` (0.1 m): a cell *visited* by a frame (inside the projected
 footprint, away from its border) gets +1 visit, +1 paint vote when any of its
-pixels is paint, and the mean background / chroma.
+pixels is paint, and the mean background / chroma.  Visits and votes are counted a
+second time for the cells the frame saw at most ``paint_range`` (12 m) ahead: the paint
+test uses those near views where at least ``min_visits`` frames gave one (the pixel map
+shows each point as the newest, nearest view saw it, and a near view is sharper and
+bent less by an error of the pose or the pitch), and every view elsewhere.
 
 Convention: the grids are the pixel-map engine's global north-up grids
 (``bddmap.pixelmap.mosaic.TiledMosaic.grid_from_world``): cell (col, row) of resolution r
@@ -41,7 +45,9 @@ from ..pixelmap.ipm import IpmFootprint, warp_frame
 
 #: Channels of the accumulator: (name, dtype); sums are float32, counts uint16 (saturating).
 CHANNELS = (("visits", np.uint16), ("paint", np.uint16), ("yellow", np.uint16), ("bg", np.float32), ("chroma", np.float32),
-            ("gray", np.float32))
+            ("gray", np.float32), ("near_visits", np.uint16), ("near_paint", np.uint16), ("near_yellow", np.uint16))
+#: counts of every view and of the near views (``near_*``)
+_COUNTS = ("visits", "paint", "yellow", "near_visits", "near_paint", "near_yellow")
 
 
 def grid_from_world(resolution: float) -> np.ndarray:
@@ -62,6 +68,17 @@ class FrameEvidence:
     bg: np.ndarray  # (h, w) float32 mean grey of the paint-free ground
     chroma: np.ndarray  # (h, w) float32 mean chroma of the smoothed frame
     gray: np.ndarray  # (h, w) float32 grey of the frame (not smoothed: resolves double lines)
+    near: np.ndarray | None = None  # (h, w) bool: seen at most paint_range ahead (None: every visited cell)
+
+
+def _near(shape, row0: int, col0: int, resolution: float, pose, reach: float) -> np.ndarray:
+    """(h, w) bool: the cells (global grid, ``grid_from_world``) whose centre lies at most ``reach``
+    ahead of the ego pose (x, y, yaw) along its heading."""
+    h, w = shape
+    x = (col0 + np.arange(w) + 0.5) * resolution - float(pose[0])
+    y = -(row0 + np.arange(h) + 0.5) * resolution - float(pose[1])
+    c, s = np.cos(float(pose[2])), np.sin(float(pose[2]))
+    return (x[None, :] * c + y[:, None] * s) <= reach
 
 
 def detect_frame(frame: np.ndarray, pose, fp: IpmFootprint, cfg) -> FrameEvidence | None:
@@ -102,7 +119,7 @@ def detect_frame(frame: np.ndarray, pose, fp: IpmFootprint, cfg) -> FrameEvidenc
     if f == 1:
         visit = valid_e > 0
         return FrameEvidence(r0, c0, visit, paint, yellow, bg.astype(np.float32), chroma.astype(np.float32),
-                             raw.astype(np.float32))
+                             raw.astype(np.float32), _near(visit.shape, r0, c0, cfg.acc_resolution, pose, cfg.paint_range))
     H, W = valid_e.shape
     sh = (H // f, f, W // f, f)
     visit = valid_e.reshape(sh).min(axis=(1, 3)) > 0
@@ -115,6 +132,7 @@ def detect_frame(frame: np.ndarray, pose, fp: IpmFootprint, cfg) -> FrameEvidenc
         bg=cv2.resize(bg, (W // f, H // f), interpolation=cv2.INTER_AREA).astype(np.float32),
         chroma=cv2.resize(chroma, (W // f, H // f), interpolation=cv2.INTER_AREA).astype(np.float32),
         gray=cv2.resize(raw, (W // f, H // f), interpolation=cv2.INTER_AREA).astype(np.float32),
+        near=_near(visit.shape, r0 // f, c0 // f, cfg.acc_resolution, pose, cfg.paint_range),
     )
 
 
@@ -145,7 +163,9 @@ class EvidenceGrid:
         T = self.tile
         r_lo, r_hi = ev.row0 + int(rows[0]), ev.row0 + int(rows[-1])
         c_lo, c_hi = ev.col0 + int(cols[0]), ev.col0 + int(cols[-1])
-        src = {"visits": ev.visit, "paint": ev.paint, "yellow": ev.yellow, "bg": ev.bg, "chroma": ev.chroma, "gray": ev.gray}
+        near = ev.visit if ev.near is None else ev.visit & ev.near
+        src = {"visits": ev.visit, "paint": ev.paint, "yellow": ev.yellow, "bg": ev.bg, "chroma": ev.chroma, "gray": ev.gray,
+               "near_visits": near, "near_paint": ev.paint & near, "near_yellow": ev.yellow & near}
         for tr in range(r_lo // T, r_hi // T + 1):
             for tc in range(c_lo // T, c_hi // T + 1):
                 gr0, gr1 = max(tr * T, r_lo), min((tr + 1) * T - 1, r_hi)
@@ -156,7 +176,7 @@ class EvidenceGrid:
                     continue
                 t = self._get((tr, tc))
                 ts = (slice(gr0 - tr * T, gr1 - tr * T + 1), slice(gc0 - tc * T, gc1 - tc * T + 1))
-                for name in ("visits", "paint", "yellow"):
+                for name in _COUNTS:
                     a = t[name][ts]
                     inc = (src[name][ps] & m) & (a < 65535)
                     a += inc.astype(np.uint16)
@@ -176,7 +196,8 @@ class EvidenceGrid:
 
     def dense(self, min_visits: int = 1) -> dict[str, np.ndarray]:
         """Per-cell rasters of the written extent (uint8 each, 1 byte per cell):
-        ``seen`` (visits >= min_visits), ``paint`` and ``yellow`` (vote ratios x 255),
+        ``seen`` (visits >= min_visits), ``paint`` and ``yellow`` (vote ratios x 255: of the near
+        views where at least ``min_visits`` saw the cell, else of every view),
         ``bg``, ``chroma`` and ``gray`` (means), ``visits`` (clipped to 255)."""
         r0, r1, c0, c1 = self.extent
         H, W = r1 - r0 + 1, c1 - c0 + 1
@@ -194,8 +215,12 @@ class EvidenceGrid:
             nz = np.maximum(v, 1.0)
             out["visits"][os_] = np.minimum(v, 255).astype(np.uint8)
             out["seen"][os_] = v >= min_visits
-            out["paint"][os_] = np.round(255.0 * t["paint"][ts] / nz).astype(np.uint8)
-            out["yellow"][os_] = np.round(255.0 * t["yellow"][ts] / np.maximum(t["paint"][ts], 1)).astype(np.uint8)
+            use_near = t["near_visits"][ts] >= min_visits
+            votes = np.where(use_near, t["near_paint"][ts], t["paint"][ts]).astype(np.float32)
+            views = np.where(use_near, t["near_visits"][ts].astype(np.float32), nz)
+            yellow = np.where(use_near, t["near_yellow"][ts], t["yellow"][ts]).astype(np.float32)
+            out["paint"][os_] = np.round(255.0 * votes / np.maximum(views, 1.0)).astype(np.uint8)
+            out["yellow"][os_] = np.round(255.0 * yellow / np.maximum(votes, 1.0)).astype(np.uint8)
             out["bg"][os_] = np.clip(np.round(t["bg"][ts] / nz), 0, 255).astype(np.uint8)
             out["chroma"][os_] = np.clip(np.round(t["chroma"][ts] / nz), 0, 255).astype(np.uint8)
             out["gray"][os_] = np.clip(np.round(t["gray"][ts] / nz), 0, 255).astype(np.uint8)

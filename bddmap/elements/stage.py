@@ -69,7 +69,8 @@ class ElementsConfig:
     yellow_rb: float = 45.0  # yellow paint: red - blue above this (levels)
     # ---- accumulation and filtering
     min_visits: int = 3  # a cell counts as seen after this many frames
-    paint_ratio: float = 0.35  # a cell is paint when painted in this fraction of the frames that saw it
+    paint_ratio: float = 0.35  # a cell is paint when painted in this fraction of the frames that saw it ...
+    paint_range: float = 12.0  # ... at most this far ahead (m), where min_visits did (the near views the pixel map shows)
     min_piece_length: float = 0.6  # m: shorter paint pieces are dropped (specks)
     # ---- dividers
     link_min_piece: float = 2.0  # m: pieces at least this long are linked; shorter ones join the line they lie on
@@ -117,6 +118,8 @@ class ElementsConfig:
             raise BddmapError("invalid elements config: simplify_tolerance must be in [0, 1] m")
         if not 0 < self.paint_ratio <= 1:
             raise BddmapError("invalid elements config: paint_ratio must be in (0, 1]")
+        if self.paint_range <= self.min_range:
+            raise BddmapError("invalid elements config: paint_range must be beyond min_range")
         if self.max_range <= self.min_range or self.max_lateral <= 0:
             raise BddmapError("invalid elements config: empty ground footprint (max_range, min_range, max_lateral)")
         return self
