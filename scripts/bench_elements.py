@@ -15,6 +15,9 @@ must edit): per class, Chamfer AP, recall of the truth's length within 0.3 m, fa
 per 100 m and the edit ratio, against the truth *as drawn on each clip's own pixel map*
 (estimated poses: the real use; true poses beside it), on the tuning seeds (``--seed``,
 ``--clips``) and on held-out seeds never tuned on (``--held-out-seed``, ``--held-out``).
+``--real`` makes every clip with the conditions of real footage (``real_footage``: a light paved
+shoulder 1.5-2.5 m wide, worn and faded paint, two cars parked over the right curb, a GPS speed
+bias of +-5 %; shadows as always), in clip folders of their own; ``--real wear,parked`` only some.
 ``--json OUT`` writes ``{"estimated": {class: {"ap", "recall_0.3m", "false_per_100m",
 "edit_ratio"}}, "true": {...}}`` for the held-out clips (the tuning clips under "tuning",
 the world-frame tables below under "world_frame").
@@ -31,7 +34,7 @@ metres), so AP at 0.5 m is expected to be low.  ``distance`` "polyline" (default
 point-to-line) and "points" (MapTR exactly: point-to-sampled-point) are both shown.
 
     .venv/bin/python scripts/bench_elements.py [--clips 6] [--duration 20] [--size 640x360]
-        [--seed 1] [--held-out 6] [--held-out-seed 101] [--workdir DIR] [--json OUT.json]
+        [--seed 1] [--held-out 6] [--held-out-seed 101] [--workdir DIR] [--json OUT.json] [--real [LIST]]
 """
 
 from __future__ import annotations
@@ -135,15 +138,33 @@ def fmt_table(name: str, res: dict) -> str:
     return "\n".join(lines)
 
 
+#: the synth conditions of real footage (``--real``), each a set of ``SynthConfig`` fields
+REAL = {"shoulder": {"light_shoulder": True}, "wear": {"paint_wear": 0.6}, "parked": {"parked": 2}, "bias": {}}
+
+
+def real_footage(seed: int, which: str = "all") -> dict:
+    """The synth conditions of real footage (``--real [LIST]``): a light paved shoulder
+    (``shoulder``), worn and faded paint (``wear``), two cars parked over the right curb
+    (``parked``), a GPS speed bias of +5 % on even seeds and -5 % on odd ones (``bias``); the
+    default shadows across the road are always there.  ``which``: ``all`` or a comma list."""
+    names = list(REAL) if which == "all" else which.split(",")
+    fields = {}
+    for n in names:
+        fields.update(REAL[n])
+    if "bias" in names:
+        fields["gps_speed_bias"] = 0.05 if seed % 2 == 0 else -0.05
+    return fields
+
+
 def run_clips(args, work: Path, first_seed: int, n: int, group: str) -> list[dict]:
     """Every clip generated (or reused), through both modes, its maps scored as it finishes."""
     scen = args.scenarios.split(",")
     runs = []
     for k in range(n):
         seed, sc = first_seed + k, scen[k % len(scen)]
-        root = work / f"{sc}-{seed}"
+        root = work / (f"{sc}-{seed}" + ("" if not args.real else "-real" if args.real == "all" else f"-{args.real}"))
         t = time.perf_counter()
-        cid = make_clip(root, synth_config(args, seed, sc))
+        cid = make_clip(root, synth_config(args, seed, sc, **(real_footage(seed, args.real) if args.real else {})))
         r = run_clip(root, cid, args.force, args.redo_elements)
         r["scenario"], r["seed"], r["group"] = sc, seed, group
         runs.append(r)
@@ -234,7 +255,13 @@ def main() -> int:
     ap.add_argument("--force", action="store_true", help="redo every stage")
     ap.add_argument("--redo-elements", action="store_true", help="redo the elements stage only")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
+    ap.add_argument("--real", nargs="?", const="all", default=None, metavar="LIST",
+                    help="clips with the conditions of real footage (their own clip folders): all (default) or a "
+                         "comma list of shoulder (light paved shoulders), wear (worn paint), parked (cars parked over "
+                         "the curb), bias (GPS speed bias +-5 %%)")
     args = ap.parse_args()
+    if args.real and args.real != "all" and not set(args.real.split(",")) <= set(REAL):
+        ap.error(f"--real takes all or a comma list of {', '.join(REAL)}, got {args.real!r}")
     print_load("bench_elements")
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_elements_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -244,7 +271,8 @@ def main() -> int:
     world = score(runs, vars(args) | {"size": size_text(args.size), "workdir": str(work),
                                       "json": str(args.json) if args.json else None})
     print()
-    print(f"{len(runs)} clips of {args.duration:g} s at {size_text(args.size)}; work folder {work}")
+    print(f"{len(runs)} clips of {args.duration:g} s at {size_text(args.size)}"
+          + (f" with the conditions of real footage (--real {args.real})" if args.real else "") + f"; work folder {work}")
     print_results(world, runs)
     results = {**(ruler(held) if held else {"estimated": None, "true": None}),
                "tuning": ruler(tuning), "held_out_seeds": [r["seed"] for r in held],

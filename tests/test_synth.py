@@ -511,3 +511,28 @@ def test_no_edge_lines_removes_only_the_edge_lines():
     assert solid and not [e for e in w1.elements if e[0] == "divider" and e[2].get("style") == "solid"]
     assert sorted(map(key, w1.elements)) == sorted(key(e) for e in w0.elements if e not in solid)
     assert sum(e[0] == "boundary" for e in w1.elements) >= 2  # the curbs bound the road instead
+
+
+def test_real_footage_options_change_only_what_they_name():
+    """--light-shoulder widens the spine's shoulder and paves it lighter (the boundary moves out to
+    the new curb, the lane lines stay); --paint-wear sets the wear; --parked adds parked cars on the
+    right curb and leaves the other vehicles as they were."""
+    base = SynthConfig(seed=5, duration=8.0, width=256, height=144, scenario="straight", vehicles=2)
+    p0 = plan(base)
+    p1 = plan(dataclasses.replace(base, light_shoulder=True, paint_wear=0.7, parked=2))
+    s0, s1 = p0.world.spine, p1.world.spine
+    assert 1.5 <= s1.shoulder <= 2.5 and s1.right_edge == s0.right_edge and s1.curb_right < s0.curb_right
+    assert 1.3 <= p1.world.style["shoulder_light"] <= 1.5 and p1.world.style["paint_wear"] == 0.7
+    assert p1.world.layers["shoulder_light"] and not p0.world.layers["shoulder_light"]
+    div = lambda p: sorted(round(g.length, 3) for c, g, _ in p.world.elements if c == "divider")  # noqa: E731
+    assert div(p1) == div(p0)
+    # the truth's boundary is the new curb: as far outside the right edge line as the shoulder is wide
+    right_edge_line = next(g for c, g, a in p1.world.elements if c == "divider" and a.get("offset") == round(s1.right_edge, 4))
+    bnd = [g for c, g, _ in p1.world.elements if c == "boundary"]
+    mid = right_edge_line.interpolate(0.5, normalized=True)
+    assert min(b.distance(mid) for b in bnd) == pytest.approx(s1.shoulder, abs=0.05)
+    parked = [v for v in p1.vehicles if v.kind == "parked"]
+    assert len(parked) == 2 and all(v.offset == s1.curb_right and v.s[0] == v.s[-1] for v in parked)
+    assert [v.summary() for v in p1.vehicles if v.kind != "parked"] == [v.summary() for v in p0.vehicles]
+    with pytest.raises(BddmapError, match="paint_wear"):
+        dataclasses.replace(base, paint_wear=1.5).check()

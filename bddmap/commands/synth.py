@@ -46,6 +46,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-shadows", dest="shadows", action="store_false", help="no tree/building shadows on the ground")
     p.add_argument("--no-edge-lines", dest="edge_lines", action="store_false",
                    help="no painted edge lines: the outer lanes end at the curb (an urban street)")
+    p.add_argument("--light-shoulder", action="store_true",
+                   help="the road's shoulder 1.5-2.5 m wide and paved lighter than the lanes (the road ends at the curb)")
+    p.add_argument("--paint-wear", type=bounded_float(0, 0.9), default=None, metavar="W",
+                   help="worn and faded paint, 0 fresh .. 0.9 (default: 0-0.35 from the seed)")
+    p.add_argument("--parked", type=bounded_int(0, 10), default=0, metavar="N",
+                   help="cars parked half over the right curb, hiding the road's edge (default 0)")
     p.add_argument("--encoder", choices=ENCODERS, default=d.encoder, help="video encoder (default auto: libx264, else OpenCV mp4v)")
     p.add_argument("--force", action="store_true", help="overwrite an existing clip with the same id")
     add_quiet(p)
@@ -72,6 +78,9 @@ def run(args: argparse.Namespace) -> int:
         vehicles=args.vehicles,
         shadows=args.shadows,
         edge_lines=args.edge_lines,
+        light_shoulder=args.light_shoulder,
+        paint_wear=args.paint_wear,
+        parked=args.parked,
         encoder=args.encoder,
     )
     t0 = time.perf_counter()

@@ -47,7 +47,7 @@ from .drive import Drive, plan_lateral, plan_longitudinal
 from .gps import GpsTrack, draw_ids, draw_place, draw_times, info_json, simulate_gps, simulate_imu
 from .render import Renderer
 from .truth import FrameChange, poses_json
-from .vehicles import Vehicle, draw_vehicles, plan_vehicles
+from .vehicles import Vehicle, draw_vehicles, plan_parked, plan_vehicles
 from .world import World, build_world, draw_spec, junction_zones
 
 __all__ = ["SynthConfig", "SynthPlan", "SynthResult", "SCENARIOS", "FPS", "plan", "generate", "render_frames"]
@@ -122,8 +122,12 @@ def plan(config: SynthConfig) -> SynthPlan:
             s_stop = lon.stop["s_stop"]
         elif lon.start_from_rest and g_drive.random() < 0.6:
             s_stop = 0.0
+    light = None
+    if config.light_shoulder:  # a stream of its own: the rest of the clip is unchanged
+        g_sh = R.stream(seed, "light_shoulder")
+        light = (float(g_sh.uniform(1.5, 2.5)), float(g_sh.uniform(1.3, 1.5)))
     world = build_world(spec, g_world, float(lon.s.min()), float(lon.s.max()), s_stop, config.shadows,
-                        config.edge_lines)
+                        config.edge_lines, light, config.paint_wear)
     lat = plan_lateral(g_drive, world.spine, lon, config.duration, junction_zones(world), config.lane_changes)
     drive = Drive(world.spine, lon, lat)
 
@@ -131,6 +135,7 @@ def plan(config: SynthConfig) -> SynthPlan:
     gps = simulate_gps(R.stream(seed, "gps"), drive, true_origin, start_ms, end_ms, config)
     gyro, acc = simulate_imu(R.stream(seed, "imu"), drive, camera, start_ms, end_ms)
     vehicles = plan_vehicles(R.stream(seed, "vehicles"), world, drive, config.duration, config.vehicles)
+    vehicles += plan_parked(R.stream(seed, "parked"), world, drive, config.duration, config.parked)
 
     t = np.arange(config.n_frames) / FPS
     st = drive.poses(t)

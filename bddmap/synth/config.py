@@ -41,6 +41,9 @@ class SynthConfig:
     lane_changes: bool | None = None  # the ego changes lanes; None: from the seed (needs 2+ lanes)
     shadows: bool = True  # static shadows (trees, buildings) on the ground
     edge_lines: bool = True  # solid edge lines; False: the outer lanes end at the curb (an urban street)
+    light_shoulder: bool = False  # the spine's shoulder 1.5-2.5 m wide and paved lighter than the lanes (the road still ends at the curb)
+    paint_wear: float | None = None  # 0 fresh .. 0.9 worn and faded paint; None: 0-0.35 from the seed
+    parked: int = 0  # parked cars along the right curb of the spine, half over it (occluding the road's edge)
     hood_frac: float | None = None  # hood height as a fraction of the frame height; None: 0-0.15
     sensor_noise: float = 2.5  # std of the per-pixel sensor noise (8-bit levels)
     encoder: str = "auto"  # auto (libx264, else OpenCV mp4v) | libx264 | mp4v
@@ -74,6 +77,10 @@ class SynthConfig:
             probs.append(f"focal_px must be within 0.2-3 x the width, got {self.focal_px!r}")
         if self.vehicles is not None and (not isinstance(self.vehicles, int) or not 0 <= self.vehicles <= 20):
             probs.append(f"vehicles must be an integer in [0, 20], got {self.vehicles!r}")
+        if self.paint_wear is not None and not (math.isfinite(self.paint_wear) and 0 <= self.paint_wear <= 0.9):
+            probs.append(f"paint_wear must be in [0, 0.9], got {self.paint_wear!r}")
+        if not isinstance(self.parked, int) or not 0 <= self.parked <= 10:
+            probs.append(f"parked must be an integer in [0, 10], got {self.parked!r}")
         if self.hood_frac is not None and not (0 <= self.hood_frac <= 0.3):
             probs.append(f"hood_frac must be in [0, 0.3], got {self.hood_frac!r}")
         if not (math.isfinite(self.sensor_noise) and 0 <= self.sensor_noise <= 20):

@@ -162,12 +162,16 @@ class GroundLevel:
             g = st["asphalt_gray"] * (1.0 + 0.09 * blotch) + 7.0 * grain
             asphalt = g[..., None] + np.array(st["asphalt_tint"], np.float32)
             lay(mr, asphalt)
+            if st.get("shoulder_light"):  # a paved shoulder lighter than the lanes, a little coarser
+                lay(self._mask("shoulder_light", A, box), asphalt * np.float32(st["shoulder_light"]) + (4.0 * grain)[..., None])
             lay(self._mask("patch_dark", A, box), asphalt * np.float32(0.82))
             lay(self._mask("patch_light", A, box), asphalt * np.float32(1.15))
             pw, py = self._mask("paint_white", A, box), self._mask("paint_yellow", A, box)
             if pw is not None or py is not None:
                 wear = R.fbm(self.keys["wear"], A, shape, (0.15, 0.6, 2.0), (0.3, 0.4, 0.3))
-                keep = np.clip(1.0 - st["paint_wear"] * (0.6 + 1.2 * np.abs(wear)) + 0.04 * grain, 0.4, 1.0)
+                # worn paint keeps 40 % of its contrast at least; beyond the seeds' 0.35 it fades further
+                floor = 0.4 if st["paint_wear"] <= 0.35 else 0.1
+                keep = np.clip(1.0 - st["paint_wear"] * (0.6 + 1.2 * np.abs(wear)) + 0.04 * grain, floor, 1.0)
                 if pw is not None:
                     lay(pw * keep, (st["paint_white"] + 3.0 * grain)[..., None] * np.ones(3, np.float32))
                 if py is not None:

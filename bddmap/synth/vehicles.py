@@ -23,7 +23,7 @@ _COLOURS = [(235, 235, 235), (185, 185, 190), (40, 40, 42), (40, 40, 170), (150,
 
 @dataclass(frozen=True)
 class Vehicle:
-    kind: str  # lead | oncoming | same | cross
+    kind: str  # lead | oncoming | same | cross | parked
     road: Road
     t: np.ndarray  # (N,) simulation times
     s: np.ndarray  # (N,) arc length along the road at those times
@@ -139,6 +139,30 @@ def plan_vehicles(rng: np.random.Generator, world: World, drive: Drive, duration
                 continue
             sgn = -1.0 if rev else 1.0
             out.append(Vehicle(kind, cr, t, sgn * v * (t - tp), d, rev, L, W, H, bgr))
+    return out
+
+
+def plan_parked(rng: np.random.Generator, world: World, drive: Drive, duration: float, count: int) -> list[Vehicle]:
+    """``count`` cars parked along the spine's right curb, their centre on it (half over the
+    sidewalk, half over the road's edge), where the ego drives past them and away from the
+    junctions; at least 12 m apart.  Drawn from a stream of their own."""
+    if count <= 0:
+        return []
+    road, lon = world.spine, drive.lon
+    lo, hi = float(lon.s.min()) + 10.0, float(lon.s.max()) + 15.0
+    zones = [(j.cut["spine"][0] - 8.0, j.cut["spine"][1] + 8.0) for j in world.junctions]
+    t = np.array([0.0, max(duration, 1e-3)])
+    out, used = [], []
+    for _ in range(40 * count):
+        if len(out) >= count or hi <= lo:
+            break
+        s0 = float(rng.uniform(lo, hi))
+        if any(a <= s0 <= b for a, b in zones) or any(abs(s0 - u) < 12.0 for u in used):
+            continue
+        L, W, H = _size(rng)
+        bgr = tuple(float(c) for c in _COLOURS[int(rng.integers(len(_COLOURS)))])
+        used.append(s0)
+        out.append(Vehicle("parked", road, t, np.array([s0, s0]), float(road.curb_right), False, L, W, H, bgr))
     return out
 
 

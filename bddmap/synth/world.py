@@ -21,7 +21,7 @@ import numpy as np
 from shapely.geometry import LineString, Polygon
 from shapely.ops import linemerge, unary_union
 
-from .markings import CROSSING_DEPTH_M, Painter, band_polygon, polygons
+from .markings import CROSSING_DEPTH_M, Painter, _subtract_intervals, band_polygon, polygons
 from .path import Path, Segment
 
 
@@ -309,6 +309,19 @@ def _curbs(area: Polygon, roads: list[Road]) -> list[tuple[str, object, dict]]:
     return out
 
 
+def _shoulders(road: Road, junctions: list[Junction], area: Polygon, edge_w: float) -> list[Polygon]:
+    """The paved shoulders of ``road``: from its edge lines' outer side to the curb, both sides,
+    cut at the junctions and kept on the road surface."""
+    pieces = _subtract_intervals(road.s_min, road.s_max, [j.cut[road.name] for j in junctions if road.name in j.cut])
+    out = []
+    for s0, s1 in pieces:
+        for inner, curb in ((road.right_edge - edge_w / 2.0, road.curb_right), (road.left_edge + edge_w / 2.0, road.curb_left)):
+            if abs(curb - inner) > 0.05:
+                band = band_polygon(road.path, s0, s1, (inner + curb) / 2.0, abs(curb - inner))
+                out += polygons(band.intersection(area))
+    return out
+
+
 def _draw_style(rng: np.random.Generator, paint: dict, curb_w: float, walk_w: float, fillet: float) -> dict:
     """Colours and texture parameters of the world (drawn last)."""
     g = float(rng.uniform(62.0, 105.0))
@@ -337,12 +350,16 @@ def build_world(
     s_stop_junction: float | None = None,
     shadows: bool = True,
     edge_lines: bool = True,
+    light_shoulder: tuple[float, float] | None = None,
+    paint_wear: float | None = None,
 ) -> World:
     """Lay out the roads around the ego's drive from arc length ``s_ego_min`` to ``s_ego_max``.
 
     ``s_stop_junction``: where the ego stops for a junction (the junction is placed
     just ahead of it), or None.  The steps draw from ``rng`` in a fixed order (the
-    world of a seed never changes).
+    world of a seed never changes).  ``light_shoulder``: (width m, grey factor) of the spine's
+    shoulder, paved lighter than the lanes (drawn by the caller from a stream of its own);
+    ``paint_wear``: the paint's wear instead of the one drawn.
     """
     S = max(s_ego_max, 1.0)
     painter = Painter(rng, shadows, edge_lines)
@@ -353,7 +370,8 @@ def build_world(
     if second is not None:
         crossings.append(second)
     spine_path = Path(0.0, 0.0, spec.heading0, tuple(segments))
-    spine = Road("spine", spine_path, s_ego_min - 80.0, S + 260.0, spec.lane_width, spec.n_fwd, spec.n_back, spec.shoulder)
+    shoulder = light_shoulder[0] if light_shoulder is not None else spec.shoulder
+    spine = Road("spine", spine_path, s_ego_min - 80.0, S + 260.0, spec.lane_width, spec.n_fwd, spec.n_back, shoulder)
     roads, junctions = _cross_roads(spine, crossings, rng)
     painter.paint_roads(roads, junctions)
 
@@ -368,10 +386,15 @@ def build_world(
     outer2 = area.buffer(curb_w + walk_w, quad_segs=4)
     painter.decorations(roads, area)
     layers = dict(painter.layers)
+    layers["shoulder_light"] = [] if light_shoulder is None else _shoulders(spine, junctions, area, painter.paint["edge_width"])
     layers["road"] = [area]
     layers["curb"] = polygons(outer1.difference(area))
     layers["sidewalk"] = polygons(outer2.difference(outer1))
     style = _draw_style(rng, painter.paint, curb_w, walk_w, fillet)
+    if light_shoulder is not None:
+        style["shoulder_light"] = round(float(light_shoulder[1]), 4)
+    if paint_wear is not None:
+        style["paint_wear"] = round(float(paint_wear), 4)
     return World(roads=roads, junctions=junctions, elements=painter.elements, layers=layers, style=style, road_area=area)
 
 
