@@ -24,6 +24,7 @@ calibration <= 20 % of decode time.
     .venv/bin/python scripts/bench_calibration.py --clips 12 --size 640x360 --duration 20
     .venv/bin/python scripts/bench_calibration.py --dataset runs/synth/dataset   # a built dataset's clips
     .venv/bin/python scripts/bench_calibration.py --focal-truth 560,700,900 --clips 8 --seed 100   # --focal auto
+    .venv/bin/python scripts/bench_calibration.py --duration 11 --fps 10   # short 10 fps clips, a key frame every 12
 """
 
 from __future__ import annotations
@@ -53,8 +54,37 @@ TARGETS = {"median_deg": 0.3, "p90_deg": 0.6, "height_pct": 5.0, "time_ratio": 0
 
 
 def make_clip(cache: Path, seed: int, scenario: str, args) -> dict:
-    """Generate (or reuse from the cache) one synthetic clip; returns its paths."""
-    return cached_clip(cache, seed, scenario, args, **({"edge_lines": False} if args.no_edge_lines else {}))
+    """Generate (or reuse from the cache) one synthetic clip; returns its paths (with ``--fps``: of
+    its copy at that frame rate)."""
+    rec = cached_clip(cache, seed, scenario, args, **({"edge_lines": False} if args.no_edge_lines else {}))
+    return at_frame_rate(rec, args.fps) if args.fps else rec
+
+
+def at_frame_rate(rec: dict, fps: int, gop: int = 12) -> dict:
+    """``rec``'s clip re-encoded at ``fps`` (every ``30 / fps``-th frame, H.264 with a key frame
+    every ``gop`` frames, as a 10 fps dashcam writes it), in a folder of its own beside it; the
+    same info JSON, camera and world (the calibration does not use the true poses)."""
+    src = Path(rec["video"])
+    out = src.parents[1] / f"fps{fps}" / "videos" / src.name
+    if not out.is_file():
+        import av  # noqa: PLC0415  (only this option needs it)
+
+        out.parent.mkdir(parents=True, exist_ok=True)
+        every = max(1, round(30 / fps))
+        tmp = out.with_suffix(".part.mov")
+        with av.open(str(src)) as inp, av.open(str(tmp), "w") as dst:
+            st = dst.add_stream("libx264", rate=fps)
+            first = True
+            for i, fr in enumerate(inp.decode(video=0)):
+                if first:
+                    st.width, st.height, st.pix_fmt, st.gop_size = fr.width, fr.height, "yuv420p", gop
+                    first = False
+                if i % every == 0:
+                    img = av.VideoFrame.from_ndarray(fr.to_ndarray(format="yuv420p"), format="yuv420p")
+                    dst.mux(st.encode(img))
+            dst.mux(st.encode())
+        tmp.replace(out)
+    return {**rec, "video": str(out)}
 
 
 def ego_lane_bounds(synth: dict) -> str:
@@ -97,6 +127,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--no-edge-lines", action="store_true",
                     help="clips without painted edge lines (bddmap synth --no-edge-lines): an outer ego lane is "
                          "bounded by one painted line and the curb")
+    ap.add_argument("--fps", type=int, choices=(5, 10, 15), default=None,
+                    help="calibrate each clip's copy at this frame rate (every 3rd frame for 10 fps, a key frame every "
+                         "12 frames: the short 10 fps clips of other dashcams)")
     ap.add_argument("--focal-truth", metavar="PX,PX,..",
                     help="instead: render every clip with these focal lengths (px at 1280 width; synth focal_px) and "
                          "report --focal auto's estimate, with the lane-width prior and with the true --height")
