@@ -70,9 +70,9 @@ def at_frame_rate(rec: dict, fps: int, gop: int = 12) -> dict:
         import av  # noqa: PLC0415  (only this option needs it)
 
         out.parent.mkdir(parents=True, exist_ok=True)
-        every = max(1, round(30 / fps))
         tmp = out.with_suffix(".part.mov")
         with av.open(str(src)) as inp, av.open(str(tmp), "w") as dst:
+            every = max(1, round(float(inp.streams.video[0].average_rate) / fps))
             st = dst.add_stream("libx264", rate=fps)
             first = True
             for i, fr in enumerate(inp.decode(video=0)):
@@ -273,6 +273,9 @@ def main(argv=None) -> int:
     if args.dataset is not None:
         return dataset_errors(args.dataset, args.truth or args.dataset.resolve().parent / "source" / "truth")
 
+    if args.fps and (args.focal_truth or args.dataset is not None):
+        print("bench_calibration: --fps goes with the default clips only (not --focal-truth or --dataset)", file=sys.stderr)
+        return 2
     if args.focal_truth:
         with clip_cache(args.cache, "bench_calibration_") as cache:
             res = focal_bench(cache, args)

@@ -353,9 +353,15 @@ def test_refine_crossing_puts_its_sides_on_the_stripes_edges():
     out = refine_crossing(big, np.array([0.0, 1.0]), d, g)
     minx, miny, maxx, maxy = out.bounds
     assert np.allclose([minx, maxx, miny, maxy], [a0, a1, b0, b1], atol=0.06), out.bounds
-    # no contrast (the stripes unseen): the rectangle stays as it was
+    # no contrast (the stripes unseen): the rectangle stays as it was, also one turned off the
+    # stripes' direction (its sides are never re-drawn in another frame)
     d["seen"][:] = 0
     assert refine_crossing(big, np.array([0.0, 1.0]), d, g).equals(big)
+    from shapely import affinity
+
+    turned = affinity.rotate(big, 20.0)
+    along = np.array([np.sin(np.radians(-23.0)), np.cos(np.radians(-23.0))])  # 3 degrees off its own axis
+    assert refine_crossing(turned, along, d, g).equals(turned)
 
 
 def test_the_paint_test_uses_the_near_views_where_there_are_enough():

@@ -534,5 +534,9 @@ def test_real_footage_options_change_only_what_they_name():
     parked = [v for v in p1.vehicles if v.kind == "parked"]
     assert len(parked) == 2 and all(v.offset == s1.curb_right and v.s[0] == v.s[-1] for v in parked)
     assert [v.summary() for v in p1.vehicles if v.kind != "parked"] == [v.summary() for v in p0.vehicles]
+    # on the default narrow shoulder a parked car stands further out: at most 0.2 m past the edge line
+    p2 = plan(dataclasses.replace(base, parked=3))
+    parked = [v for v in p2.vehicles if v.kind == "parked"]
+    assert parked and all(v.offset + v.width / 2 <= p2.world.spine.right_edge + 0.2 + 1e-9 for v in parked)
     with pytest.raises(BddmapError, match="paint_wear"):
         dataclasses.replace(base, paint_wear=1.5).check()

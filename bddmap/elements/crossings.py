@@ -30,18 +30,22 @@ def _stripe_corners(p: dict) -> np.ndarray:
     return np.vstack([a + h * n, a - h * n, b + h * n, b - h * n])
 
 
-def _half_level(prof: np.ndarray, pos: np.ndarray, start: float, stop: float, level: float) -> float | None:
+def _half_level(prof: np.ndarray, pos: np.ndarray, start: float, stop: float, level: float,
+                from_above: bool) -> float | None:
     """Where ``prof`` (sampled at increasing ``pos``) first crosses ``level`` going from ``start``
-    to ``stop`` (linear interpolation between samples); None if it does not."""
+    to ``stop`` (linear interpolation between samples); None if it does not, or if it does not
+    start on the expected side (above ``level`` when ``from_above``, else below: a line just
+    outside a crossing is not its edge)."""
     order = np.nonzero((pos >= min(start, stop)) & (pos <= max(start, stop)))[0]
     if stop < start:
         order = order[::-1]
-    inside = prof[order[0]] >= level if len(order) else False
+    if len(order) == 0 or not np.isfinite(prof[order[0]]) or (prof[order[0]] >= level) != from_above:
+        return None
     for a, b in zip(order[:-1], order[1:]):
         pa, pb = prof[a], prof[b]
         if not (np.isfinite(pa) and np.isfinite(pb)):
             return None
-        if (pb >= level) != inside:
+        if (pb >= level) != from_above:
             w = (level - pa) / (pb - pa) if pb != pa else 0.5
             return float(pos[a] + w * (pos[b] - pos[a]))
     return None
@@ -49,14 +53,19 @@ def _half_level(prof: np.ndarray, pos: np.ndarray, start: float, stop: float, le
 
 def refine_crossing(poly: Polygon, along: np.ndarray, d: dict, g, margin: float = 0.6, step: float = 0.05,
                     key: str = "gray", min_contrast: float = 20.0) -> Polygon:
-    """The crossing rectangle ``poly`` with its sides where the paint's share (``d["paint"]``, on
-    grid ``g``) falls to half its level inside: the stripes' ends (``along``: the stripes'
-    direction) at half the mean share across the crossing, the outer stripes' edges at half the
-    stripes' peak share.  The stripes' pieces are cut at ``paint_ratio`` (about a third), which
-    puts every side of the blurred paint some 0.1-0.3 m too far out; a side with no clear half
-    level within ``margin`` of it stays."""
+    """The crossing rectangle ``poly`` with its sides where the frames' mean grey (``d[key]``, on
+    grid ``g``) crosses half-way between its level inside and outside, in the stripes' frame
+    (``along``: their direction): the stripes' ends on the profile averaged across
+    the crossing, the outer stripes' edges on the profile averaged along the stripes (inside: its
+    90th percentile, the stripes' own grey).  The stripes' pieces are cut at ``paint_ratio``
+    (about a third), which puts every side of the blurred paint some 0.1-0.3 m too far out.  A
+    side with no such crossing within ``margin`` of it, or under ``min_contrast`` grey levels
+    (half that along the stripes, where gaps halve the mean), stays; ``poly`` itself when none
+    moves."""
     box = np.asarray(poly.exterior.coords)[:4]
     ctr = box.mean(axis=0)
+    # the stripes' own frame: v along them (the minimum-area rectangle of the stripes' points
+    # can be turned a few degrees off it)
     v = along / max(np.hypot(*along), 1e-9)
     u = np.array([-v[1], v[0]])
     su, sv = (box - ctr) @ u, (box - ctr) @ v
@@ -81,15 +90,19 @@ def refine_crossing(poly: Polygon, along: np.ndarray, d: dict, g, margin: float 
         hi_t, lo_t = np.nanmedian(p_t[in_t]), np.nanmedian(p_t[out_t])
         hi_s, lo_s = np.nanpercentile(p_s[in_s], 90), np.nanmedian(p_s[out_s])
     if np.isfinite(hi_s) and np.isfinite(lo_s) and hi_s - lo_s > min_contrast:
+        # from outside in: the first rise to half-way is the outer stripe's outer edge
         for k, (start, stop) in enumerate(((A0 - margin, A0 + margin), (A1 + margin, A1 - margin))):
-            x = _half_level(p_s, ss, start, stop, (hi_s + lo_s) / 2)
+            x = _half_level(p_s, ss, start, stop, (hi_s + lo_s) / 2, from_above=False)
             if x is not None:
                 ext[k] = x
     if np.isfinite(hi_t) and np.isfinite(lo_t) and hi_t - lo_t > min_contrast / 2:
+        # from inside out: the first fall to half-way is the stripes' end
         for k, (start, stop) in enumerate(((B0 + margin, B0 - margin), (B1 - margin, B1 + margin))):
-            x = _half_level(p_t, tt, start, stop, (hi_t + lo_t) / 2)
+            x = _half_level(p_t, tt, start, stop, (hi_t + lo_t) / 2, from_above=True)
             if x is not None:
                 ext[2 + k] = x
+    if ext == [A0, A1, B0, B1]:
+        return poly
     a0, a1, b0, b1 = ext
     if a1 - a0 < 0.5 or b1 - b0 < 0.5:
         return poly

@@ -8,7 +8,8 @@
   != none), as a shapely geometry.
 * :func:`truth_in_area` -- the true map clipped to that area: every true line becomes
   the pieces of it inside the area (pieces shorter than ``min_length`` dropped),
-  crossings are kept when at least half of them is inside.
+  crossings are kept when at least half of them is inside, cut to it when one piece of them
+  inside is that large (a reviewer draws what the map shows).
 * :func:`evaluate_clip` -- Chamfer AP (``bddmap.metrics.vector``) of a clip folder's
   ``elements.json`` against the clipped truth.
 * :func:`truth_on_estimated_map` -- a clip's ``annotation.json`` from the truth, as a
@@ -162,9 +163,9 @@ def truth_in_area(truth: Annotation, area, min_length: float = 2.0, min_crossing
         if isinstance(g, Polygon):
             inside = g.intersection(area)
             if g.area > 0 and inside.area >= min_crossing_frac * g.area:
-                if inside.area < g.area - 1e-9:
-                    part = max(getattr(inside, "geoms", [inside]), key=lambda p: p.area)
-                    if isinstance(part, Polygon) and part.is_valid:
+                if inside.area < g.area - 1e-9:  # cut to the area: its largest piece, if that alone is enough
+                    part = max(getattr(inside, "geoms", [inside]), key=lambda p: getattr(p, "area", 0.0))
+                    if isinstance(part, Polygon) and part.is_valid and part.area >= min_crossing_frac * g.area:
                         e = replace(e, geometry=part.simplify(0.02))
                 out.append(e)
             continue

@@ -128,7 +128,8 @@ def edit_cost(pred: list, truth: list, tol: float = EDIT_TOL_M, pair_distance: f
         m, edited = _moved(pred[i], _line(truth[j]), tol)
         a = _far(_vertices(truth[j].simplify(SCRATCH_SIMPLIFY_M, preserve_topology=True)), edited, tol)
         if m + a > 1 + scratch_vertices(truth[j]):
-            continue  # deleting it and drawing the truth is less work: counted so below
+            continue  # deleting it and drawing the truth is less work: counted so below (only the
+            # longest piece is tried: a shorter one along the same truth is deleted either way)
         moved, added = moved + m, added + a
         pairs.append((i, j))
     paired_p, paired_t = {i for i, _ in pairs}, {j for _, j in pairs}

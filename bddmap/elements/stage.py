@@ -118,6 +118,9 @@ class ElementsConfig:
             raise BddmapError("invalid elements config: simplify_tolerance must be in [0, 1] m")
         if not 0 < self.paint_ratio <= 1:
             raise BddmapError("invalid elements config: paint_ratio must be in (0, 1]")
+        if self.edge_reach and (self.edge_reach < 0.1 or self.edge_window <= 0 or self.edge_smoothness < 0):
+            raise BddmapError("invalid elements config: edge_reach must be 0 (off) or at least 0.1 m, edge_window "
+                              "positive and edge_smoothness not negative")
         if self.paint_range <= self.min_range:
             raise BddmapError("invalid elements config: paint_range must be beyond min_range")
         if self.max_range <= self.min_range or self.max_lateral <= 0:

@@ -123,7 +123,7 @@ def plan(config: SynthConfig) -> SynthPlan:
         elif lon.start_from_rest and g_drive.random() < 0.6:
             s_stop = 0.0
     light = None
-    if config.light_shoulder:  # a stream of its own: the rest of the clip is unchanged
+    if config.light_shoulder:  # a stream of its own: no other random draw changes (the wider road moves the junctions' approaches)
         g_sh = R.stream(seed, "light_shoulder")
         light = (float(g_sh.uniform(1.5, 2.5)), float(g_sh.uniform(1.3, 1.5)))
     world = build_world(spec, g_world, float(lon.s.min()), float(lon.s.max()), s_stop, config.shadows,

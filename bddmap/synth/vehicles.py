@@ -143,9 +143,11 @@ def plan_vehicles(rng: np.random.Generator, world: World, drive: Drive, duration
 
 
 def plan_parked(rng: np.random.Generator, world: World, drive: Drive, duration: float, count: int) -> list[Vehicle]:
-    """``count`` cars parked along the spine's right curb, their centre on it (half over the
-    sidewalk, half over the road's edge), where the ego drives past them and away from the
-    junctions; at least 12 m apart.  Drawn from a stream of their own."""
+    """``count`` cars parked along the spine's right curb, over the road's edge: their centre on the
+    curb (half over the sidewalk), or further out where the shoulder is narrow, so that no car
+    reaches more than 0.2 m past the edge line into the lane; along the stretch the ego drives
+    (and up to 15 m beyond it, ahead in the last frames), away from the junctions, at least 12 m
+    apart.  Drawn from a stream of their own."""
     if count <= 0:
         return []
     road, lon = world.spine, drive.lon
@@ -162,7 +164,8 @@ def plan_parked(rng: np.random.Generator, world: World, drive: Drive, duration: 
         L, W, H = _size(rng)
         bgr = tuple(float(c) for c in _COLOURS[int(rng.integers(len(_COLOURS)))])
         used.append(s0)
-        out.append(Vehicle("parked", road, t, np.array([s0, s0]), float(road.curb_right), False, L, W, H, bgr))
+        into_road = min(0.0, road.shoulder + 0.2 - W / 2.0)  # the centre's offset from the curb, towards the road
+        out.append(Vehicle("parked", road, t, np.array([s0, s0]), float(road.curb_right + into_road), False, L, W, H, bgr))
     return out
 
 
