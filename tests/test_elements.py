@@ -96,6 +96,16 @@ def test_rerun_skips_when_up_to_date(truth_clip):
     assert not elements.run_stage(clip, ElementsConfig(frame_step=4), force=True).skipped
 
 
+def test_a_newer_vectorizer_redoes_the_elements_of_an_older_one(truth_clip, monkeypatch):
+    """Elements made by an older vectorizer (same config) are redone once, then skipped again."""
+    _, clip, _ = truth_clip
+    elements.run_stage(clip)  # up to date with this version (the tests before may have changed its config)
+    assert elements.run_stage(clip).skipped
+    monkeypatch.setattr(elements, "METHOD_VERSION", elements.METHOD_VERSION + 1)
+    assert not elements.run_stage(clip).skipped
+    assert elements.run_stage(clip).skipped
+
+
 def test_own_decode_gives_what_the_pixel_map_pass_shares(truth_clip, tmp_path):
     """A resumed batch may run the elements stage alone (its pixel map already done): it then
     decodes the frames itself, and must find exactly what the shared pixel-map pass found."""

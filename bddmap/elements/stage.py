@@ -324,6 +324,9 @@ def extract_elements(frames, poses: np.ndarray, K, cam_from_ego, hood_rows: int,
 
 
 # --------------------------------------------------------------------------- the stage
+#: the vectorizer's version in the stage record: raised when the same config gives other
+#: elements (clip folders made before then redo their elements once, not keep the old ones)
+METHOD_VERSION = 2
 #: the elements stage's files: ``elements.json`` carries its record
 ELEMENTS = ClipStage(STAGE, "elements")
 
@@ -338,7 +341,7 @@ def run_stage(clip, config: ElementsConfig = ElementsConfig(), force: bool = Fal
     used when it was made with this config, these poses and these hood rows."""
     manifest = clip.load_manifest()
     video, _ = clip.source_paths(manifest)
-    stage_cfg = {"elements": config.check().to_json()}
+    stage_cfg = {"elements": config.check().to_json(), "method": METHOD_VERSION}
     inputs = {"video": video, "trajectory": clip.path("trajectory"), "calibration": clip.path("calibration")}
     if clip.exists("pixelmap_meta"):
         inputs["pixelmap_meta"] = clip.path("pixelmap_meta")
@@ -419,4 +422,4 @@ def _extract_for_clip(clip, manifest: dict, video, traj, config: ElementsConfig,
     return res
 
 
-__all__ = ["ElementsConfig", "ElementsResult", "EvidencePass", "SharedEvidence", "StageResult", "accumulate", "extract_elements", "run_stage", "STAGE"]
+__all__ = ["METHOD_VERSION", "ElementsConfig", "ElementsResult", "EvidencePass", "SharedEvidence", "StageResult", "accumulate", "extract_elements", "run_stage", "STAGE"]
