@@ -11,7 +11,7 @@ import numpy as np
 from shapely.geometry import Polygon
 
 from .pieces import DisjointSets
-from .polyline import world_to_cells
+from .polyline import sample_seen
 
 
 def _oriented(p: dict):
@@ -73,11 +73,7 @@ def refine_crossing(poly: Polygon, along: np.ndarray, d: dict, g, margin: float 
     ss = np.arange(A0 - margin, A1 + margin + step / 2, step)
     tt = np.arange(B0 - margin, B1 + margin + step / 2, step)
     P = ctr + ss[None, :, None] * u + tt[:, None, None] * v  # (T, S, 2)
-    c = world_to_cells(g, P.reshape(-1, 2)).astype(np.float32).reshape(P.shape)
-    mx, my = np.ascontiguousarray(c[..., 0]), np.ascontiguousarray(c[..., 1])
-    seen = cv2.remap((d["seen"] > 0).astype(np.float32), mx, my, cv2.INTER_LINEAR, borderValue=0.0)
-    grey = cv2.remap(d[key].astype(np.float32), mx, my, cv2.INTER_LINEAR, borderValue=0.0)
-    grey[seen < 0.99] = np.nan
+    grey = sample_seen(d, g, P, (key,))[key]
     in_s = (ss >= A0) & (ss <= A1)
     in_t = (tt >= B0 + 0.4) & (tt <= B1 - 0.4)
     out_s = (ss < A0 - 0.3) | (ss > A1 + 0.3)

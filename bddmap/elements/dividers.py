@@ -11,8 +11,8 @@ import shapely
 from shapely.geometry import LineString
 
 from .pieces import link_pieces
-from .polyline import (arclen, confidence, disk, extend_to_unseen, fill_polys, inside_fraction, resample_polyline,
-                       smooth_polyline, world_to_cells)
+from .polyline import (arclen, confidence, disk, extend_to_unseen, fill_polys, inside_fraction, left_normals,
+                       resample_polyline, smooth_polyline, world_to_cells)
 
 
 def _chain_polyline(chain, lines) -> tuple[np.ndarray, float]:
@@ -96,9 +96,7 @@ def cross_profile(img: np.ndarray, valid: np.ndarray, grid, line: np.ndarray, ha
     q = resample_polyline(line, 0.5)
     if len(q) < 3:
         return None
-    t = np.gradient(q, axis=0)
-    t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
-    n = np.c_[-t[:, 1], t[:, 0]]
+    n = left_normals(q)
     offs = np.arange(-half, half + 1e-9, step)
     pts = q[None, :, :] + offs[:, None, None] * n[None, :, :]
     c = world_to_cells(grid, pts.reshape(-1, 2)).astype(np.float32)

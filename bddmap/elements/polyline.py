@@ -62,6 +62,28 @@ def sample_mask(mask: np.ndarray, grid, xy: np.ndarray) -> np.ndarray:
     return out
 
 
+def sample_seen(d: dict, grid, P: np.ndarray, keys) -> dict:
+    """The rasters ``d[key]`` for ``keys`` sampled bilinearly at the world points ``P`` (..., 2):
+    {key: float32 array of ``P``'s leading shape}, NaN where the point is not fully seen
+    (``d["seen"]`` interpolated below 0.99) or off the raster."""
+    c = world_to_cells(grid, P.reshape(-1, 2)).astype(np.float32).reshape(P.shape)
+    mx, my = np.ascontiguousarray(c[..., 0]), np.ascontiguousarray(c[..., 1])
+
+    def at(a):
+        return cv2.remap(np.ascontiguousarray(a, np.float32), mx, my, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+
+    bad = ~(at((d["seen"] > 0).astype(np.float32)) > 0.99)
+    return {k: np.where(bad, np.float32(np.nan), at(d[k])) for k in keys}
+
+
+def left_normals(q: np.ndarray) -> np.ndarray:
+    """(n, 2) unit left normals of the polyline ``q`` (n, 2) at its vertices."""
+    t = np.gradient(q, axis=0)
+    t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
+    return np.c_[-t[:, 1], t[:, 0]]
+
+
 def inside_fraction(mask: np.ndarray, grid, line: np.ndarray) -> float:
     """Fraction of the stations (every 0.5 m) of ``line`` on ``mask``."""
     q = resample_polyline(line, 0.5)

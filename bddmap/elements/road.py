@@ -6,6 +6,7 @@ joined across short gaps (:func:`join_boundaries`) into boundary elements."""
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import replace
 
 import cv2
@@ -16,8 +17,8 @@ from shapely.ops import substring
 
 from ..core.geometry import PixelmapGrid
 from .pieces import link_pieces
-from .polyline import (arclen, cells_inside, cells_to_world, confidence, disk, extend_to_unseen, resample_polyline,
-                       sample_mask, smooth_polyline, world_to_cells)
+from .polyline import (arclen, cells_inside, cells_to_world, confidence, disk, extend_to_unseen, left_normals,
+                       resample_polyline, sample_mask, sample_seen, smooth_polyline)
 
 
 def coarsen(d: dict, paint: np.ndarray, grid, f: int):
@@ -237,15 +238,6 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.nonzero(d == 1)[0].tolist(), np.nonzero(d == -1)[0].tolist()))
 
 
-def _profiles(rasters: dict, grid, P: np.ndarray) -> dict:
-    """The rasters sampled bilinearly at the world points ``P`` (N, S, 2): {key: (N, S) float32},
-    NaN outside the raster."""
-    c = world_to_cells(grid, P.reshape(-1, 2)).astype(np.float32).reshape(P.shape)
-    mx, my = np.ascontiguousarray(c[..., 0]), np.ascontiguousarray(c[..., 1])
-    return {k: cv2.remap(np.ascontiguousarray(a, np.float32), mx, my, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan) for k, a in rasters.items()}
-
-
 def _best_path(score: np.ndarray, smoothness: float) -> np.ndarray:
     """The offset index per station (N,) that maximises the summed ``score`` (N, S) minus
     ``smoothness`` per offset step between neighbouring stations (dynamic programming)."""
@@ -280,9 +272,7 @@ def refine_edge(line: np.ndarray, d: dict, g, road: np.ndarray, gc, cfg) -> tupl
     q = smooth_polyline(line, cfg.edge_ref_sigma, 0.5)
     if len(q) < 3 or cfg.edge_reach <= 0:
         return line, False
-    t = np.gradient(q, axis=0)
-    t /= np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
-    n = np.c_[-t[:, 1], t[:, 0]]
+    n = left_normals(q)
     left, right = sample_mask(road, gc, q + 0.6 * n).mean(), sample_mask(road, gc, q - 0.6 * n).mean()
     if abs(left - right) < 0.3:
         return line, False
@@ -290,12 +280,11 @@ def refine_edge(line: np.ndarray, d: dict, g, road: np.ndarray, gc, cfg) -> tupl
     step = 0.05
     k = max(1, int(round(cfg.edge_window / step)))
     offs = np.arange(-cfg.edge_reach - cfg.edge_window, cfg.edge_reach + cfg.edge_window + step / 2, step)
-    pr = _profiles({"seen": (d["seen"] > 0).astype(np.float32), "bg": d["bg"], "chroma": d["chroma"]}, g,
-                   q[:, None, :] + offs[None, :, None] * out_n[:, None, :])
-    bad = ~(pr["seen"] > 0.99)
-    bg, ch = np.where(bad, np.nan, pr["bg"]), np.where(bad, np.nan, pr["chroma"])
+    pr = sample_seen(d, g, q[:, None, :] + offs[None, :, None] * out_n[:, None, :], ("bg", "chroma"))
+    bg, ch = pr["bg"], pr["chroma"]
     inner = offs <= -0.3
-    with np.errstate(all="ignore"):  # a station seen nowhere on the road side: all NaN
+    with warnings.catch_warnings():  # a station seen nowhere on the road side: all NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
         asph = np.nanmedian(bg[:, inner], axis=1)
         asph_c = np.nanmedian(ch[:, inner], axis=1)
     f = np.abs(bg - asph[:, None]) + 3.0 * np.abs(ch - asph_c[:, None])
