@@ -398,3 +398,78 @@ def test_near_cells_are_measured_along_the_heading():
     assert m[0].tolist() == [True] * 12 + [False] * 8
     m = _near((20, 1), 0, 0, 1.0, (0.5, 0.0, -np.pi / 2), 5.0)  # heading south down the column
     assert m[:, 0].tolist() == [True] * 5 + [False] * 15
+
+
+# --------------------------------------------------------------------------- paved shoulders
+def _shoulder_scene(profile, line_grey: float = 250.0, seed: int = 0):
+    """Fine rasters (0.1 m) across a straight solid edge line along y = 0 (x 0..40 m): asphalt
+    (grey 80) below it, and above it the bands of ``profile`` [(width m, grey), ...] outwards from
+    the line's outer edge; the line 0.15 m wide (``line_grey``, painted in every view), blurred a
+    little as the views blur it.  ``bg`` is the paint-free ground (the line's cells take the grey
+    on their side), ``gray`` the ground with the paint."""
+    from scipy.ndimage import gaussian_filter
+
+    from bddmap.core.geometry import PixelmapGrid
+
+    rng = np.random.default_rng(seed)
+    g = PixelmapGrid(x0=0.0, y0=6.0, resolution=0.1, width=400, height=120)  # x 0..40, y 6..-6
+    y = g.y0 - g.resolution * np.arange(g.height)
+    col = np.full(len(y), 80.0)
+    edge = 0.075
+    for width, grey in profile:
+        col[y >= edge] = grey
+        edge += width
+    bg = np.repeat(col[:, None], g.width, 1) + rng.normal(0.0, 3.0, (g.height, g.width))
+    on_line = np.abs(y) < 0.075
+    gray = np.where(on_line[:, None], line_grey, bg)
+    bg, gray = (gaussian_filter(a, 0.8) for a in (bg, gray))
+    paint = np.repeat(np.where(on_line, 255, 0)[:, None], g.width, 1)
+    d = {"seen": np.ones(bg.shape, np.uint8), "chroma": np.full(bg.shape, 3, np.uint8),
+         "bg": np.clip(bg, 0, 255).astype(np.uint8), "gray": np.clip(gray, 0, 255).astype(np.uint8),
+         "paint": gaussian_filter(paint.astype(float), 0.8).astype(np.uint8)}
+    q = np.c_[np.arange(2.0, 38.01, 1.0), np.zeros(37)]
+    return d, g, q, np.tile([0.0, 1.0], (len(q), 1))  # left normals: +y
+
+
+@pytest.mark.parametrize("width", [1.4, 2.3])
+def test_a_paved_shoulder_lighter_than_the_asphalt_is_measured_to_its_curb(width):
+    from bddmap.elements.road import paved_shoulder
+
+    d, g, q, n = _shoulder_scene([(width, 112.0), (0.2, 150.0), (3.0, 135.0)])  # shoulder, curb, sidewalk
+    w = paved_shoulder(q, n, 1, d, g, 80.0, ElementsConfig())
+    assert w is not None and abs(w - (0.075 + width)) < 0.15, w
+    assert paved_shoulder(q, n, -1, d, g, 80.0, ElementsConfig()) is None  # the asphalt side
+    assert paved_shoulder(q, n, 1, d, g, 80.0, ElementsConfig(paved_shoulder_max=0.0)) is None  # off
+
+
+@pytest.mark.parametrize("profile, line_grey", [
+    ([(0.4, 80.0), (0.2, 150.0), (2.0, 135.0), (3.0, 95.0)], 250.0),  # a strip of asphalt, the curb, a sidewalk, dirt
+    ([(1.8, 112.0), (3.0, 110.0)], 250.0),  # a light shoulder that fades into a sidewalk of its own grey
+    ([(2.0, 140.0), (3.0, 95.0)], 175.0),  # a curb taken for a line: its sidewalk is nearly as light
+    ([(1.8, 190.0), (3.0, 120.0)], 250.0),  # beyond the line a band brighter than any shoulder
+])
+def test_no_paved_shoulder_where_the_ground_beyond_the_line_says_otherwise(profile, line_grey):
+    from bddmap.elements.road import paved_shoulder
+
+    d, g, q, n = _shoulder_scene(profile, line_grey)
+    assert paved_shoulder(q, n, 1, d, g, 80.0, ElementsConfig()) is None
+
+
+def test_edge_bands_give_the_paved_shoulder_to_the_road():
+    from bddmap.core.geometry import PixelmapGrid
+    from bddmap.elements.road import coarsen, edge_bands
+
+    d, g, q, n = _shoulder_scene([(1.9, 112.0), (0.2, 150.0), (3.0, 135.0)])
+    dc, paint_c, gc = coarsen(d, d["paint"] > 89, g, 2)
+    assert isinstance(gc, PixelmapGrid)
+    road_like = (dc["bg"] < 100) | paint_c  # the asphalt only: the light shoulder is above any road threshold
+    line = np.c_[np.arange(1.0, 39.01, 0.5), np.zeros(77)]
+    bands, info, paved = edge_bands(road_like, gc, [line], ElementsConfig(), (), d, g, 80.0)
+    assert [i["side"] for i in info] == ["left"] and info[0]["paved"] and len(paved) == 1
+    assert abs(info[0]["shoulder_m"] - 1.975) < 0.15
+    ys = np.asarray(paved[0].exterior.coords)[:, 1]
+    assert ys.min() > -0.01 and abs(ys.max() - info[0]["shoulder_m"]) < 1e-6
+    assert all(b.bounds[1] >= info[0]["shoulder_m"] + 0.3 - 1e-6 for b in bands)  # the cut starts beyond it
+    # without the fine rasters the shoulder is the road-like cells' extent, as before
+    _, info0, paved0 = edge_bands(road_like, gc, [line], ElementsConfig(), ())
+    assert not paved0 and info0[0]["shoulder_m"] < 0.4 and not info0[0]["paved"]

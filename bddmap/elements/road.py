@@ -89,8 +89,64 @@ def road_like(d: dict, paint: np.ndarray, path_cells: np.ndarray, cfg, ahead_cel
     return (grey | near_paint) & dark & seen, info
 
 
-def edge_bands(r0: np.ndarray, grid, lines: list[np.ndarray], cfg, crossings=()) -> tuple[list[Polygon], list[dict]]:
-    """Areas beyond the road's outermost solid lines that cannot be road.
+def paved_shoulder(q: np.ndarray, n: np.ndarray, side: int, d: dict, g, asphalt: float | None, cfg) -> float | None:
+    """The width (m, from the line's centre) of a paved shoulder lighter than the asphalt beyond
+    the edge line ``q`` (stations 1 m apart, left normals ``n``) on ``side``, or None.
+
+    The ground beyond the line is read on the fine rasters ``d`` (grid ``g``) as the median over
+    the line's stations, every 0.1 m out to ``paved_shoulder_max``.  A shoulder is a grey band
+    (chroma below ``road_chroma``) 1.1-2.2 x the asphalt 0.3-0.7 m from the line, that the line's
+    own paint outshines as paint outshines its ground (a curb taken for a line does not: its
+    sidewalk is nearly as light), and that begins right beyond the paint: the first 0.5 m of the
+    plain grey there are at least 1.1 x the asphalt and within 15 % of each other (not a strip of
+    asphalt before a curb).  It ends at the first step of ``|grey - band| + 3 |chroma - band
+    chroma|`` between 0.4 m windows of at least ``paved_min_step`` and 3 % of the band's grey, a
+    local maximum; without one (the shoulder fades into a sidewalk of its own grey, or the unseen
+    begins first) there is no shoulder."""
+    if not cfg.paved_shoulder_max or asphalt is None:
+        return None
+    step, win = 0.1, 0.4
+    k = int(round(win / step))
+    offs = np.arange(0.3, cfg.paved_shoulder_max + win + 1e-9, step)
+    r = sample_seen(d, g, q[None] + side * offs[:, None, None] * n[None], ("bg", "chroma"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: offsets never seen
+        m, c = np.nanmedian(r["bg"], 1), np.nanmedian(r["chroma"], 1)
+        line_grey = float(np.nanmedian(sample_seen(d, g, q, ("gray",))["gray"]))
+    if not np.isfinite(m[:k]).all():
+        return None
+    ref, ref_c = float(np.median(m[:k])), float(np.median(c[:k]))
+    if not (1.1 * asphalt <= ref <= 2.2 * asphalt and ref_c < cfg.road_chroma):
+        return None
+    if not line_grey >= ref + max(cfg.paint_contrast, cfg.paint_contrast_rel * ref):
+        return None
+    # the ground right beyond the line's paint is the band, not a strip of asphalt before a curb
+    near = np.arange(0.1, 1.0 + 1e-9, step)
+    r = sample_seen(d, g, q[None] + side * near[:, None, None] * n[None], ("gray", "paint"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        ng, npaint = np.nanmedian(r["gray"], 1), np.nanmedian(r["paint"], 1)
+    off_paint = np.flatnonzero(npaint < 255 * cfg.paint_ratio)
+    first = ng[off_paint[0]:off_paint[0] + 5] if len(off_paint) else np.zeros(0)
+    if len(first) < 5 or not (np.nanmin(first) >= 1.1 * asphalt and np.nanmax(first[1:]) <= 1.15 * np.nanmin(first)):
+        return None
+    dev = np.abs(m - ref) + 3.0 * np.abs(c - ref_c)
+    cs = np.r_[0.0, np.cumsum(np.nan_to_num(dev, nan=np.inf))]  # unseen offsets: inf, then NaN steps
+    i = np.arange(k, len(offs) - k + 1)
+    with np.errstate(invalid="ignore"):
+        s = (cs[i + k] - cs[i]) / k - (cs[i] - cs[i - k]) / k  # the window after offs[i] minus the one before
+    need = max(cfg.paved_min_step, 0.03 * ref)
+    for j in range(1, len(i) - 1):
+        if not np.isfinite(s[j]):
+            return None  # the unseen begins before any step
+        if s[j] >= need and s[j] >= s[j - 1] and s[j] >= s[j + 1] and offs[i[j]] <= cfg.paved_shoulder_max:
+            return float(offs[i[j]])
+    return None
+
+
+def edge_bands(r0: np.ndarray, grid, lines: list[np.ndarray], cfg, crossings=(), d: dict | None = None, g=None,
+               asphalt: float | None = None) -> tuple[list[Polygon], list[dict], list[Polygon]]:
+    """Areas beyond the road's outermost solid lines that cannot be road, and paved shoulders.
 
     ``r0`` are the road-like cells or paint.  A solid line is an edge line when they
     continue on one side of it (>= 70 % of its stations at 1.0-2.2 m) and not on the
@@ -99,9 +155,12 @@ def edge_bands(r0: np.ndarray, grid, lines: list[np.ndarray], cfg, crossings=())
     ``+ 8.3 m`` beyond the line is excluded from the road, which cuts off shadows on the
     sidewalk that look like asphalt.  The band stops 6 m short of a line end near a
     crossing (junction corners begin there) and reaches 2 m past other ends (bridging
-    gaps between pieces of one line).  Returns (bands, per edge line {side, shoulder_m})."""
+    gaps between pieces of one line).  Where the road-like cells stop at the line but a paved
+    shoulder lighter than the asphalt goes on beyond it (:func:`paved_shoulder`, on the fine rasters
+    ``d``, grid ``g``), the shoulder is that band, which is returned to be added to the road.
+    Returns (bands, per edge line {side, shoulder_m, paved}, paved shoulders)."""
     crossings = shapely.STRtree(list(crossings)) if len(crossings) else None
-    bands, info = [], []
+    bands, info, paved = [], [], []
     for line in lines:
         q = resample_polyline(line, 1.0)
         if len(q) < 8:
@@ -127,6 +186,9 @@ def edge_bands(r0: np.ndarray, grid, lines: list[np.ndarray], cfg, crossings=())
         if len(w) < 0.3 * len(q):
             continue
         shoulder = float(np.median(w))
+        wide = paved_shoulder(q, n, side, d, g, asphalt, cfg) if d is not None else None
+        wide = wide if wide is not None and wide > shoulder + 0.3 else None
+        shoulder = wide if wide is not None else shoulder
         # at a junction (a crossing near the end) the corner begins before the line ends:
         # trim the band there; elsewhere extend it a little (bridges gaps between pieces)
         ext = []
@@ -147,8 +209,11 @@ def edge_bands(r0: np.ndarray, grid, lines: list[np.ndarray], cfg, crossings=())
         band = outer.difference(inner)
         if not band.is_empty:
             bands.append(band)
-            info.append({"side": "left" if side > 0 else "right", "shoulder_m": round(shoulder, 3)})
-    return bands, info
+            info.append({"side": "left" if side > 0 else "right", "shoulder_m": round(shoulder, 3),
+                         "paved": wide is not None})
+            if wide is not None:
+                paved.append(core.buffer(side * wide, single_sided=True))
+    return bands, info, paved
 
 
 def road_mask(r0: np.ndarray, forbidden: np.ndarray, path_cells: np.ndarray, cfg, res: float) -> np.ndarray:

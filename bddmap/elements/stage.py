@@ -87,7 +87,9 @@ class ElementsConfig:
     road_resolution: float = 0.2  # m per cell of the road-surface rasters (a multiple of acc_resolution)
     road_chroma: float = 14.0  # road surface is grey: chroma below this
     road_open: float = 1.0  # m: radius of the opening that smooths the road surface (cuts thin leaks)
-    shoulder_max: float = 1.2  # m: road beyond the outermost solid line reaches at most this far
+    shoulder_max: float = 1.2  # m: road beyond the outermost solid line reaches at most this far ...
+    paved_shoulder_max: float = 3.2  # ... unless a paved shoulder lighter than the asphalt reaches this far (0: off)
+    paved_min_step: float = 4.0  # grey levels: the step that ends a paved shoulder (and 3 % of its grey)
     min_boundary_length: float = 4.0  # m
     boundary_gap: float = 10.0  # m: outline pieces this close that continue each other are one boundary
     extend_boundary: float = 5.0  # m: like extend_solid, for boundaries

@@ -85,11 +85,13 @@ def _rasters(grid, poses: np.ndarray, cfg) -> tuple[_Rasters, dict]:
 def _road(ras: _Rasters, items: list[dict], crossings, cfg, stats: dict) -> np.ndarray:
     """The road surface (on ``ras.gc``): road-like cells minus the bands beyond the
     outermost solid lines, connected to the driven path."""
-    bands, binfo = edge_bands(ras.r0 | ras.paint_c, ras.gc, solid_lines(items, cfg), cfg, crossings)
+    bands, binfo, paved = edge_bands(ras.r0 | ras.paint_c, ras.gc, solid_lines(items, cfg), cfg, crossings,
+                                     ras.d, ras.g, stats.get("asphalt_grey"))
     stats["edge_lines"] = binfo
     forbidden = fill_polys(ras.r0.shape, ras.gc, bands)
+    r0 = ras.r0 | (fill_polys(ras.r0.shape, ras.gc, paved) & (ras.dc["seen"] > 0)) if paved else ras.r0
     res_c = ras.gc.resolution
-    road = road_mask(ras.r0, forbidden, ras.path_cells, cfg, res_c)
+    road = road_mask(r0, forbidden, ras.path_cells, cfg, res_c)
     stats["road_m2"] = round(float(road.sum()) * res_c * res_c, 1)
     return road
 
