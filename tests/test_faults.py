@@ -128,17 +128,21 @@ def test_disk_full_during_a_labelme_export_leaves_nothing_that_blocks_the_rerun(
         assert _files(out) == [f"{cid}/labelme.json", f"{cid}/pixelmap.png"]
 
 
-def test_a_native_thread_is_joined_when_the_pixel_map_pass_is_interrupted(synth_clip, tmp_path):
-    """Ctrl-C in the middle of the pixel-map pass: exit 130 and the interrupted line, no abort.
-    The clip is 12 s at 640x360 (the one test_no_gps uses): its pass lasts about a second, so the
-    signal lands in it even when this process is slow to see calibration.json appear (on 11 s at
-    256x144 the pass sometimes ended first, three times in a row, in a full run of the suite)."""
-    src = synth_clip(seed=4, scenario="straight", duration=12.0, width=640, height=360, vehicles=0)
+def _sigint_default():
+    """In the child: Ctrl-C as a terminal delivers it.  A test run started in the background by a
+    shell without job control ignores SIGINT, the child inherits that, and Python then installs no
+    KeyboardInterrupt handler: the signal would be ignored and the pass always finish."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def test_a_native_thread_is_joined_when_the_pixel_map_pass_is_interrupted(clip_src, tmp_path):
+    """Ctrl-C in the middle of the pixel-map pass: exit 130 and the interrupted line, no abort."""
     for attempt in range(3):
         out = tmp_path / f"clip{attempt}"
-        proc = subprocess.Popen([sys.executable, "-m", "bddmap", "build-pixelmap", str(src.video), "--info",
-                                 str(src.info), "--out", str(out), "--quiet"], cwd=ROOT,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen([sys.executable, "-m", "bddmap", "build-pixelmap", str(clip_src.video), "--info",
+                                 str(clip_src.info), "--out", str(out), "--quiet"], cwd=ROOT,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=_sigint_default)
         t0 = time.time()
         while not (out / "calibration.json").is_file() and proc.poll() is None and time.time() - t0 < 120:
             time.sleep(0.01)
