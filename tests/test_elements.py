@@ -473,3 +473,52 @@ def test_edge_bands_give_the_paved_shoulder_to_the_road():
     # without the fine rasters the shoulder is the road-like cells' extent, as before
     _, info0, paved0 = edge_bands(road_like, gc, [line], ElementsConfig(), ())
     assert not paved0 and info0[0]["shoulder_m"] < 0.4 and not info0[0]["paved"]
+
+
+# --------------------------------------------------------------------------- worn yellow lines
+def _faded_scene(chroma: float, contrast: float, painted: bool = False):
+    """0.1 m rasters of a road (asphalt grey 80, chroma 3) with a line 0.2 m wide along y = 0 whose
+    mean grey stands ``contrast`` above the paint-free ground, with mean chroma ``chroma``; the paint
+    test found it (``painted``) or not; grass (chroma 40, specks 12 levels bright) beyond y = 4 m,
+    off the road.  Returns (d, paint, road on 0.2 m cells, g, gc)."""
+    from bddmap.core.geometry import PixelmapGrid
+
+    rng = np.random.default_rng(0)
+    g = PixelmapGrid(x0=0.0, y0=6.0, resolution=0.1, width=300, height=120)  # x 0..30, y 6..-6
+    gc = PixelmapGrid(x0=0.05, y0=5.95, resolution=0.2, width=150, height=60)
+    y = g.y0 - g.resolution * np.arange(g.height)
+    line = np.abs(y) < 0.1
+    grass = y > 4.0
+    shape = (g.height, g.width)
+    bg = np.full(shape, 80.0) + rng.normal(0, 1.0, shape)
+    gray = bg + np.where(line, contrast, 0.0)[:, None] + np.where(grass[:, None], 12.0 * (rng.random(shape) < 0.2), 0.0)
+    ch = np.where(line[:, None], chroma, 3.0) + np.where(grass[:, None], 37.0, 0.0)
+    d = {"seen": np.ones(shape, np.uint8), "bg": bg.astype(np.uint8), "gray": np.clip(gray, 0, 255).astype(np.uint8),
+         "chroma": np.clip(ch, 0, 255).astype(np.uint8)}
+    paint = np.repeat(line[:, None], g.width, 1) if painted else np.zeros(shape, bool)
+    yc = gc.y0 - gc.resolution * np.arange(gc.height)
+    road = np.repeat((yc < 3.9)[:, None], gc.width, 1).astype(np.uint8)
+    return d, paint, road, g, gc
+
+
+def test_a_worn_yellow_line_the_paint_test_misses_is_found_by_its_colour():
+    from bddmap.elements.dividers import faded_yellow
+
+    d, paint, road, g, gc = _faded_scene(chroma=30.0, contrast=11.0)
+    out = faded_yellow(d, paint, road, g, gc, (), ElementsConfig())
+    y = g.y0 - g.resolution * np.arange(g.height)
+    assert out[np.abs(y) < 0.1].mean() > 0.95  # the line
+    assert not out[np.abs(y) >= 0.15].any()  # nothing else: not the asphalt, not the grass off the road
+    assert not faded_yellow(d, paint, road, g, gc, (), ElementsConfig(faded_contrast=0.0)).any()  # off
+
+
+@pytest.mark.parametrize("chroma, contrast, painted", [
+    (3.0, 11.0, False),  # a faint grey line: the colour test is what makes a faded line safe to add
+    (30.0, 4.0, False),  # yellow but no brighter than its ground
+    (30.0, 11.0, True),  # the paint test found it: nothing to add next to it
+])
+def test_no_faded_yellow_without_colour_contrast_or_where_paint_was_found(chroma, contrast, painted):
+    from bddmap.elements.dividers import faded_yellow
+
+    d, paint, road, g, gc = _faded_scene(chroma, contrast, painted)
+    assert not faded_yellow(d, paint, road, g, gc, (), ElementsConfig()).any()

@@ -15,6 +15,33 @@ from .polyline import (arclen, confidence, disk, extend_to_unseen, fill_polys, i
                        resample_polyline, smooth_polyline, world_to_cells)
 
 
+def faded_yellow(d: dict, paint: np.ndarray, road: np.ndarray, g, gc, crossings, cfg) -> np.ndarray:
+    """Cells of a worn yellow line that the paint test misses (bool, on ``g``).
+
+    A worn line stays bright in too few views for the paint test, yet over all views its cells'
+    mean grey still stands above their paint-free ground (``gray - bg`` >= ``faded_contrast`` and
+    ``faded_contrast_rel`` x ``bg``), and a yellow line keeps its colour (mean chroma >=
+    ``faded_chroma``; the asphalt's is a few levels).  Only inside the road (``road`` on ``gc``,
+    eroded by a cell: not the grass beside it), outside the crossings and at least
+    ``faded_clearance`` from any paint: they add pieces where the paint test found none, never
+    widen the pieces it found (a smeared line would merge with them).  All False when
+    ``faded_contrast`` is 0."""
+    if not cfg.faded_contrast:
+        return np.zeros(paint.shape, bool)
+    f = int(round(gc.resolution / g.resolution))
+    H, W = paint.shape
+    inside = np.kron(cv2.erode(road, np.ones((3, 3), np.uint8)), np.ones((f, f), np.uint8))[:H, :W] > 0
+    bg = d["bg"].astype(np.float32)
+    con = d["gray"].astype(np.float32) - bg
+    out = ((d["seen"] > 0) & inside & (d["chroma"] >= cfg.faded_chroma)
+           & (con >= np.maximum(cfg.faded_contrast, cfg.faded_contrast_rel * bg)))
+    r = max(1, int(round(cfg.faded_clearance / g.resolution)))
+    out &= cv2.dilate(paint.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) == 0
+    if len(crossings):
+        out &= ~fill_polys(out.shape, g, [c.buffer(0.3) for c in crossings])
+    return out
+
+
 def _chain_polyline(chain, lines) -> tuple[np.ndarray, float]:
     parts, painted = [], 0.0
     for p, rev in chain:

@@ -14,7 +14,7 @@ documented in ``data_spec/elements.md``; in short:
 4. the road surface (:func:`road_like`, :func:`edge_bands`, :func:`road_mask`):
    grey, dark ground connected to the driven path, cut off beyond the outermost
    solid lines (shadows on the sidewalk look like asphalt);
-5. dividers: chains inside the road, doubles merged, style / colour measured, ends
+5. dividers: worn yellow lines added (:func:`faded_yellow`), chains inside the road, doubles merged, style / colour measured, ends
    carried on to the edge of the seen area (:func:`extend_to_unseen`);
 6. boundaries: the road's outline where its outside was seen (:func:`boundaries_from_road`),
    moved onto the strongest step of the ground across it (:func:`refine_edge`: the asphalt's edge);
@@ -37,7 +37,7 @@ from shapely.geometry import LineString, Polygon
 
 from ..core.annotation import Element
 from .crossings import find_crossings
-from .dividers import divider_chains, divider_elements, merge_doubles, on_road, solid_lines
+from .dividers import divider_chains, divider_elements, faded_yellow, merge_doubles, on_road, solid_lines
 from .pieces import paint_pieces
 from .polyline import confidence, fill_polys, resample_polyline, world_to_cells
 from .road import boundary_elements, coarsen, edge_bands, road_like, road_mask
@@ -111,6 +111,16 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
     line_pieces = [p for i, p in enumerate(pieces) if i not in used]
     items = divider_chains(line_pieces, ras.d, crossings, res, cfg)
     road = _road(ras, items, crossings, cfg, stats)
+    faded = faded_yellow(ras.d, ras.paint, road, ras.g, ras.gc, crossings, cfg)
+    if faded.any():  # worn yellow lines: their pieces join the dividers' (not the road's edge lines)
+        stats["faded_yellow_m2"] = round(float(faded.sum()) * res * res, 1)
+        cells = ras.paint | faded
+        if crossings:  # the stripes stay the crossings'
+            cells &= ~fill_polys(cells.shape, ras.g, [c.buffer(0.3) for c in crossings])
+        _, pieces = paint_pieces(cells, ras.g, max(2, int(round(cfg.min_piece_length * 0.1 / (res * res)))))
+        line_pieces = [p for p in pieces if p["length"] >= cfg.min_piece_length]
+        d_yellow = {**ras.d, "yellow": np.where(faded, np.uint8(255), ras.d["yellow"])}
+        items = divider_chains(line_pieces, d_yellow, crossings, res, cfg)
     kept, stats["dividers_off_road"] = on_road(items, road, ras.gc, cfg)
     visited = (ras.d["visits"] > 0).astype(np.uint8)
     dividers, stats["divider_ends_extended"] = divider_elements(merge_doubles(kept, cfg), ras.d, ras.g, visited,
