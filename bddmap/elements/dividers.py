@@ -26,18 +26,26 @@ def faded_yellow(d: dict, paint: np.ndarray, road: np.ndarray, g, gc, crossings,
     ``faded_clearance`` from any paint: they add pieces where the paint test found none, never
     widen the pieces it found (a smeared line would merge with them).  All False when
     ``faded_contrast`` is 0."""
+    out = np.zeros(paint.shape, bool)
     if not cfg.faded_contrast:
-        return np.zeros(paint.shape, bool)
+        return out
+    # the colour first (few cells pass it), then the rest on those cells only
+    rr, cc = np.nonzero((d["chroma"] >= cfg.faded_chroma) & (d["seen"] > 0))
+    if len(rr) == 0:
+        return out
+    bg = d["bg"][rr, cc].astype(np.float32)
+    keep = d["gray"][rr, cc].astype(np.float32) - bg >= np.maximum(cfg.faded_contrast, cfg.faded_contrast_rel * bg)
     f = int(round(gc.resolution / g.resolution))
-    H, W = paint.shape
-    inside = np.kron(cv2.erode(road, np.ones((3, 3), np.uint8)), np.ones((f, f), np.uint8))[:H, :W] > 0
-    bg = d["bg"].astype(np.float32)
-    con = d["gray"].astype(np.float32) - bg
-    out = ((d["seen"] > 0) & inside & (d["chroma"] >= cfg.faded_chroma)
-           & (con >= np.maximum(cfg.faded_contrast, cfg.faded_contrast_rel * bg)))
+    core = cv2.erode(road, np.ones((3, 3), np.uint8))
+    rc, ccc = np.minimum(rr // f, core.shape[0] - 1), np.minimum(cc // f, core.shape[1] - 1)
+    keep &= core[rc, ccc] > 0
+    rr, cc = rr[keep], cc[keep]
+    if len(rr) == 0:
+        return out
     r = max(1, int(round(cfg.faded_clearance / g.resolution)))
-    out &= cv2.dilate(paint.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) == 0
-    if len(crossings):
+    clear = cv2.dilate(paint.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8))[rr, cc] == 0
+    out[rr[clear], cc[clear]] = True
+    if len(crossings) and out.any():
         out &= ~fill_polys(out.shape, g, [c.buffer(0.3) for c in crossings])
     return out
 

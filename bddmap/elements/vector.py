@@ -114,13 +114,12 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
     faded = faded_yellow(ras.d, ras.paint, road, ras.g, ras.gc, crossings, cfg)
     if faded.any():  # worn yellow lines: their pieces join the dividers' (not the road's edge lines)
         stats["faded_yellow_m2"] = round(float(faded.sum()) * res * res, 1)
-        cells = ras.paint | faded
-        if crossings:  # the stripes stay the crossings'
-            cells &= ~fill_polys(cells.shape, ras.g, [c.buffer(0.3) for c in crossings])
-        _, pieces = paint_pieces(cells, ras.g, max(2, int(round(cfg.min_piece_length * 0.1 / (res * res)))))
-        line_pieces = [p for p in pieces if p["length"] >= cfg.min_piece_length]
-        d_yellow = {**ras.d, "yellow": np.where(faded, np.uint8(255), ras.d["yellow"])}
-        items = divider_chains(line_pieces, d_yellow, crossings, res, cfg)
+        # faded cells lie apart from the paint (faded_clearance): their pieces are pieces of their own
+        _, more = paint_pieces(faded, ras.g, max(2, int(round(cfg.min_piece_length * 0.1 / (res * res)))))
+        more = [p for p in more if p["length"] >= cfg.min_piece_length]
+        if more:
+            d_yellow = {**ras.d, "yellow": np.where(faded, np.uint8(255), ras.d["yellow"])}
+            items = divider_chains(line_pieces + more, d_yellow, crossings, res, cfg)
     kept, stats["dividers_off_road"] = on_road(items, road, ras.gc, cfg)
     visited = (ras.d["visits"] > 0).astype(np.uint8)
     dividers, stats["divider_ends_extended"] = divider_elements(merge_doubles(kept, cfg), ras.d, ras.g, visited,
