@@ -107,10 +107,21 @@ def paved_shoulder(q: np.ndarray, n: np.ndarray, side: int, d: dict, g, asphalt:
         return None
     step, win = 0.1, 0.4
     k = int(round(win / step))
+    # the ground right beyond the line's paint is the band, not a strip of asphalt before a curb
+    # (the cheap test first: most edge lines have asphalt beyond them)
+    near = np.arange(0.1, 1.0 + 1e-9, step)
+    r = sample_seen(d, g, q[None] + side * near[:, None, None] * n[None], ("gray", "paint"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: offsets never seen
+        ng, npaint = np.nanmedian(r["gray"], 1), np.nanmedian(r["paint"], 1)
+    off_paint = np.flatnonzero(npaint < 255 * cfg.paint_ratio)
+    first = ng[off_paint[0]:off_paint[0] + 5] if len(off_paint) else np.zeros(0)
+    if len(first) < 5 or not (np.nanmin(first) >= 1.1 * asphalt and np.nanmax(first[1:]) <= 1.15 * np.nanmin(first)):
+        return None
     offs = np.arange(0.3, cfg.paved_shoulder_max + win + 1e-9, step)
     r = sample_seen(d, g, q[None] + side * offs[:, None, None] * n[None], ("bg", "chroma"))
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: offsets never seen
+        warnings.simplefilter("ignore", RuntimeWarning)
         m, c = np.nanmedian(r["bg"], 1), np.nanmedian(r["chroma"], 1)
         line_grey = float(np.nanmedian(sample_seen(d, g, q, ("gray",))["gray"]))
     if not np.isfinite(m[:k]).all():
@@ -119,16 +130,6 @@ def paved_shoulder(q: np.ndarray, n: np.ndarray, side: int, d: dict, g, asphalt:
     if not (1.1 * asphalt <= ref <= 2.2 * asphalt and ref_c < cfg.road_chroma):
         return None
     if not line_grey >= ref + max(cfg.paint_contrast, cfg.paint_contrast_rel * ref):
-        return None
-    # the ground right beyond the line's paint is the band, not a strip of asphalt before a curb
-    near = np.arange(0.1, 1.0 + 1e-9, step)
-    r = sample_seen(d, g, q[None] + side * near[:, None, None] * n[None], ("gray", "paint"))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        ng, npaint = np.nanmedian(r["gray"], 1), np.nanmedian(r["paint"], 1)
-    off_paint = np.flatnonzero(npaint < 255 * cfg.paint_ratio)
-    first = ng[off_paint[0]:off_paint[0] + 5] if len(off_paint) else np.zeros(0)
-    if len(first) < 5 or not (np.nanmin(first) >= 1.1 * asphalt and np.nanmax(first[1:]) <= 1.15 * np.nanmin(first)):
         return None
     dev = np.abs(m - ref) + 3.0 * np.abs(c - ref_c)
     cs = np.r_[0.0, np.cumsum(np.nan_to_num(dev, nan=np.inf))]  # unseen offsets: inf, then NaN steps
