@@ -404,7 +404,7 @@ def test_near_cells_are_measured_along_the_heading():
 def _shoulder_scene(profile, line_grey: float = 250.0, seed: int = 0):
     """Fine rasters (0.1 m) across a straight solid edge line along y = 0 (x 0..40 m): asphalt
     (grey 80) below it, and above it the bands of ``profile`` [(width m, grey), ...] outwards from
-    the line's outer edge; the line 0.15 m wide (``line_grey``, painted in every view), blurred a
+    the line's outer edge; the line one 0.1 m row wide (``line_grey``, painted in every view), blurred a
     little as the views blur it.  ``bg`` is the paint-free ground (the line's cells take the grey
     on their side), ``gray`` the ground with the paint."""
     from scipy.ndimage import gaussian_filter
@@ -446,6 +446,7 @@ def test_a_paved_shoulder_lighter_than_the_asphalt_is_measured_to_its_curb(width
     ([(0.4, 80.0), (0.2, 150.0), (2.0, 135.0), (3.0, 95.0)], 250.0),  # a strip of asphalt, the curb, a sidewalk, dirt
     ([(1.8, 112.0), (3.0, 110.0)], 250.0),  # a light shoulder that fades into a sidewalk of its own grey
     ([(2.0, 140.0), (3.0, 95.0)], 175.0),  # a curb taken for a line: its sidewalk is nearly as light
+                                          # (the same band beyond a painted line is a shoulder: next test)
     ([(1.8, 190.0), (3.0, 120.0)], 250.0),  # beyond the line a band brighter than any shoulder
 ])
 def test_no_paved_shoulder_where_the_ground_beyond_the_line_says_otherwise(profile, line_grey):
@@ -455,20 +456,36 @@ def test_no_paved_shoulder_where_the_ground_beyond_the_line_says_otherwise(profi
     assert paved_shoulder(q, n, 1, d, g, 80.0, ElementsConfig()) is None
 
 
+def test_the_band_a_curb_hides_is_a_shoulder_beyond_paint():
+    from bddmap.elements.road import paved_shoulder
+
+    d, g, q, n = _shoulder_scene([(2.0, 140.0), (3.0, 95.0)], 250.0)
+    w = paved_shoulder(q, n, 1, d, g, 80.0, ElementsConfig())
+    assert w is not None and abs(w - 2.075) < 0.15, w
+
+
+def test_a_curb_at_the_end_of_the_search_is_found():
+    from bddmap.elements.road import paved_shoulder
+
+    d, g, q, n = _shoulder_scene([(3.1, 112.0), (0.2, 150.0), (3.0, 135.0)])  # the curb 3.175 m out
+    w = paved_shoulder(q, n, 1, d, g, 80.0, ElementsConfig())
+    assert w is not None and abs(w - 3.175) < 0.15, w
+    assert paved_shoulder(q, n, 1, d, g, 80.0, ElementsConfig(paved_shoulder_max=2.5)) is None  # beyond its reach
+
+
 def test_edge_bands_give_the_paved_shoulder_to_the_road():
-    from bddmap.core.geometry import PixelmapGrid
     from bddmap.elements.road import coarsen, edge_bands
 
     d, g, q, n = _shoulder_scene([(1.9, 112.0), (0.2, 150.0), (3.0, 135.0)])
     dc, paint_c, gc = coarsen(d, d["paint"] > 89, g, 2)
-    assert isinstance(gc, PixelmapGrid)
     road_like = (dc["bg"] < 100) | paint_c  # the asphalt only: the light shoulder is above any road threshold
     line = np.c_[np.arange(1.0, 39.01, 0.5), np.zeros(77)]
     bands, info, paved = edge_bands(road_like, gc, [line], ElementsConfig(), (), d, g, 80.0)
     assert [i["side"] for i in info] == ["left"] and info[0]["paved"] and len(paved) == 1
     assert abs(info[0]["shoulder_m"] - 1.975) < 0.15
-    ys = np.asarray(paved[0].exterior.coords)[:, 1]
-    assert ys.min() > -0.01 and abs(ys.max() - info[0]["shoulder_m"]) < 1e-6
+    xy = np.asarray(paved[0].exterior.coords)
+    assert xy[:, 1].min() > -0.01 and abs(xy[:, 1].max() - info[0]["shoulder_m"]) < 1e-6
+    assert xy[:, 0].min() >= -1.0 - 1e-6 and xy[:, 0].max() <= 41.0 + 1e-6  # the cut's stretch: 2 m past the ends
     assert all(b.bounds[1] >= info[0]["shoulder_m"] + 0.3 - 1e-6 for b in bands)  # the cut starts beyond it
     # without the fine rasters the shoulder is the road-like cells' extent, as before
     _, info0, paved0 = edge_bands(road_like, gc, [line], ElementsConfig(), ())
@@ -492,7 +509,7 @@ def _faded_scene(chroma: float, contrast: float, painted: bool = False):
     shape = (g.height, g.width)
     bg = np.full(shape, 80.0) + rng.normal(0, 1.0, shape)
     gray = bg + np.where(line, contrast, 0.0)[:, None] + np.where(grass[:, None], 12.0 * (rng.random(shape) < 0.2), 0.0)
-    ch = np.where(line[:, None], chroma, 3.0) + np.where(grass[:, None], 37.0, 0.0)
+    ch = np.broadcast_to(np.where(line, chroma, 3.0)[:, None] + np.where(grass, 37.0, 0.0)[:, None], shape)
     d = {"seen": np.ones(shape, np.uint8), "bg": bg.astype(np.uint8), "gray": np.clip(gray, 0, 255).astype(np.uint8),
          "chroma": np.clip(ch, 0, 255).astype(np.uint8)}
     paint = np.repeat(line[:, None], g.width, 1) if painted else np.zeros(shape, bool)
@@ -522,3 +539,28 @@ def test_no_faded_yellow_without_colour_contrast_or_where_paint_was_found(chroma
 
     d, paint, road, g, gc = _faded_scene(chroma, contrast, painted)
     assert not faded_yellow(d, paint, road, g, gc, (), ElementsConfig()).any()
+
+
+def test_faded_yellow_keeps_clear_of_found_paint_and_of_crossings():
+    from shapely.geometry import box
+
+    from bddmap.elements.dividers import faded_yellow
+
+    d, paint, road, g, gc = _faded_scene(chroma=30.0, contrast=11.0)
+    y = g.y0 - g.resolution * np.arange(g.height)
+    x = g.x0 + g.resolution * np.arange(g.width)
+    paint = np.zeros(paint.shape, bool)
+    paint[np.argmin(np.abs(y - 0.2)), x < 10.0] = True  # found paint 0.2 m beside the line's first 10 m
+    paint[np.argmin(np.abs(y - 0.5)), (x >= 10.0) & (x < 20.0)] = True  # and 0.5 m beside the next 10 m
+    out = faded_yellow(d, paint, road, g, gc, [box(24.0, -2.0, 28.0, 2.0)], ElementsConfig())
+    on_line = out[np.argmin(np.abs(y))]
+    assert not on_line[x < 10.0].any()  # within 0.3 m of found paint: left to the paint's own pieces
+    assert on_line[(x >= 10.5) & (x < 19.5)].all()  # 0.5 m away: added
+    assert not on_line[(x > 23.6) & (x < 28.4)].any() and on_line[(x > 20.5) & (x < 23.4)].all()  # not in a crossing
+
+
+def test_config_refuses_unusable_shoulder_and_faded_settings():
+    for bad in ({"paved_shoulder_max": 0.5}, {"faded_clearance": -0.1}, {"faded_contrast": -1.0}):
+        with pytest.raises(BddmapError, match="invalid elements config"):
+            ElementsConfig(**bad).check()
+    ElementsConfig(paved_shoulder_max=0.0, faded_contrast=0.0).check()  # both off

@@ -22,10 +22,10 @@ def faded_yellow(d: dict, paint: np.ndarray, road: np.ndarray, g, gc, crossings,
     mean grey still stands above their paint-free ground (``gray - bg`` >= ``faded_contrast`` and
     ``faded_contrast_rel`` x ``bg``), and a yellow line keeps its colour (mean chroma >=
     ``faded_chroma``; the asphalt's is a few levels).  Only inside the road (``road`` on ``gc``,
-    eroded by a cell: not the grass beside it), outside the crossings and at least
-    ``faded_clearance`` from any paint: they add pieces where the paint test found none, never
-    widen the pieces it found (a smeared line would merge with them).  All False when
-    ``faded_contrast`` is 0."""
+    eroded by a cell: not the grass beside it), outside the crossings and farther than
+    ``faded_clearance`` from any paint along rows and columns (a square around it): they add pieces
+    where the paint test found none, never widen the pieces it found (a smeared line would merge
+    with them).  All False when ``faded_contrast`` is 0."""
     out = np.zeros(paint.shape, bool)
     if not cfg.faded_contrast:
         return out

@@ -94,31 +94,34 @@ def paved_shoulder(q: np.ndarray, n: np.ndarray, side: int, d: dict, g, asphalt:
     the edge line ``q`` (stations 1 m apart, left normals ``n``) on ``side``, or None.
 
     The ground beyond the line is read on the fine rasters ``d`` (grid ``g``) as the median over
-    the line's stations, every 0.1 m out to ``paved_shoulder_max``.  A shoulder is a grey band
-    (chroma below ``road_chroma``) 1.1-2.2 x the asphalt 0.3-0.7 m from the line, that the line's
-    own paint outshines as paint outshines its ground (a curb taken for a line does not: its
-    sidewalk is nearly as light), and that begins right beyond the paint: the first 0.5 m of the
-    plain grey there are at least 1.1 x the asphalt and within 15 % of each other (not a strip of
-    asphalt before a curb).  It ends at the first step of ``|grey - band| + 3 |chroma - band
-    chroma|`` between 0.4 m windows of at least ``paved_min_step`` and 3 % of the band's grey, a
-    local maximum; without one (the shoulder fades into a sidewalk of its own grey, or the unseen
-    begins first) there is no shoulder."""
+    the line's stations, every 0.1 m out to ``paved_shoulder_max``.  A shoulder begins right beyond
+    the paint: the plain grey of the first 0.5 m past it is at least 1.1 x the asphalt, and past
+    its first 0.1 m (the paint's blur) within 15 % of its least (not a strip of asphalt before a
+    curb).  Its paint-free ground 0.3-0.6 m from the line's centre is grey (chroma below
+    ``road_chroma``) and 1.1-2.2 x the asphalt, and the line's own paint outshines it as paint
+    outshines its ground (a curb taken for a line does not: its sidewalk is nearly as light).  It
+    ends at the first step of ``|grey - band| + 3 |chroma - band chroma|`` between 0.4 m windows
+    of at least ``paved_min_step`` and 3 % of the band's grey, a local maximum; without one (the
+    shoulder fades into a sidewalk of its own grey, or the unseen begins first) there is no
+    shoulder."""
     if not cfg.paved_shoulder_max or asphalt is None:
         return None
     step, win = 0.1, 0.4
     k = int(round(win / step))
     # the ground right beyond the line's paint is the band, not a strip of asphalt before a curb
     # (the cheap test first: most edge lines have asphalt beyond them)
-    near = np.arange(0.1, 1.0 + 1e-9, step)
+    near = step * np.arange(1, 11)  # 0.1 .. 1.0 m
     r = sample_seen(d, g, q[None] + side * near[:, None, None] * n[None], ("gray", "paint"))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: offsets never seen
         ng, npaint = np.nanmedian(r["gray"], 1), np.nanmedian(r["paint"], 1)
     off_paint = np.flatnonzero(npaint < 255 * cfg.paint_ratio)
     first = ng[off_paint[0]:off_paint[0] + 5] if len(off_paint) else np.zeros(0)
-    if len(first) < 5 or not (np.nanmin(first) >= 1.1 * asphalt and np.nanmax(first[1:]) <= 1.15 * np.nanmin(first)):
+    if len(first) < 5 or not np.isfinite(first).all():
         return None
-    offs = np.arange(0.3, cfg.paved_shoulder_max + win + 1e-9, step)
+    if not (first.min() >= 1.1 * asphalt and first[1:].max() <= 1.15 * first.min()):
+        return None
+    offs = np.round(0.3 + step * np.arange(int(round((cfg.paved_shoulder_max + win - 0.3) / step)) + 1), 6)
     r = sample_seen(d, g, q[None] + side * offs[:, None, None] * n[None], ("bg", "chroma"))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -140,7 +143,7 @@ def paved_shoulder(q: np.ndarray, n: np.ndarray, side: int, d: dict, g, asphalt:
     for j in range(1, len(i) - 1):
         if not np.isfinite(s[j]):
             return None  # the unseen begins before any step
-        if s[j] >= need and s[j] >= s[j - 1] and s[j] >= s[j + 1] and offs[i[j]] <= cfg.paved_shoulder_max:
+        if s[j] >= need and s[j] >= s[j - 1] and s[j] >= s[j + 1] and offs[i[j]] <= cfg.paved_shoulder_max + 1e-6:
             return float(offs[i[j]])
     return None
 
@@ -212,7 +215,7 @@ def edge_bands(r0: np.ndarray, grid, lines: list[np.ndarray], cfg, crossings=(),
             bands.append(band)
             info.append({"side": "left" if side > 0 else "right", "shoulder_m": round(shoulder, 3),
                          "paved": wide is not None})
-            if wide is not None:
+            if wide is not None:  # along the cut's own core: 2 m past the ends that bridge gaps between pieces
                 paved.append(core.buffer(side * wide, single_sided=True))
     return bands, info, paved
 

@@ -127,6 +127,11 @@ class ElementsConfig:
         if self.edge_reach and (self.edge_reach < 0.1 or self.edge_window <= 0 or self.edge_smoothness < 0):
             raise BddmapError("invalid elements config: edge_reach must be 0 (off) or at least 0.1 m, edge_window "
                               "positive and edge_smoothness not negative")
+        if self.paved_shoulder_max and self.paved_shoulder_max < 1.0:
+            raise BddmapError("invalid elements config: paved_shoulder_max must be 0 (off) or at least 1 m")
+        if min(self.faded_contrast, self.faded_contrast_rel, self.faded_chroma, self.faded_clearance) < 0:
+            raise BddmapError("invalid elements config: faded_contrast, faded_contrast_rel, faded_chroma and "
+                              "faded_clearance must not be negative")
         if self.paint_range <= self.min_range:
             raise BddmapError("invalid elements config: paint_range must be beyond min_range")
         if self.max_range <= self.min_range or self.max_lateral <= 0:
