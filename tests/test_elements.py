@@ -564,3 +564,76 @@ def test_config_refuses_unusable_shoulder_and_faded_settings():
         with pytest.raises(BddmapError, match="invalid elements config"):
             ElementsConfig(**bad).check()
     ElementsConfig(paved_shoulder_max=0.0, faded_contrast=0.0).check()  # both off
+
+
+def _worn_centre_line_grid(n_frames: int = 10):
+    """An evidence grid of a straight 8 m road (x 0..40 m, y -2..-10 m; asphalt grey 80) between
+    sidewalks (grey 140): solid white edge lines at y = -2.5 and -9.5 m that every view paints, and
+    a worn yellow centre line at y = -6 m that no view paints but whose mean grey stands 11 levels
+    above the ground with a yellow's chroma.  Returns (grid, poses of a drive along y = -4.2 m)."""
+    H, W = 120, 400
+    y = -(np.arange(H) + 0.5) * 0.1  # the grid's row centres (bddmap.elements.detect.grid_from_world)
+    road = (y <= -2.0) & (y >= -10.0)
+    edge = (np.abs(y + 2.5) < 0.1) | (np.abs(y + 9.5) < 0.1)
+    worn = np.abs(y + 6.0) < 0.1
+    col = lambda v: np.repeat(v.astype(np.float32)[:, None], W, 1)  # noqa: E731
+    bg = col(np.where(road, 80.0, 140.0))
+    gray = col(np.where(road, 80.0, 140.0) + np.where(edge, 130.0, 0.0) + np.where(worn, 11.0, 0.0))
+    chroma = col(np.where(worn, 30.0, 3.0))
+    paint = col(edge) > 0
+    seen = np.ones((H, W), bool)
+    g = EvidenceGrid(0.1)
+    for _ in range(n_frames):
+        g.add(FrameEvidence(0, 0, seen, paint, np.zeros((H, W), bool), bg, chroma, gray, seen))
+    x = np.arange(1.0, 39.01, 0.5)
+    return g, np.c_[x, np.full(len(x), -4.2), np.zeros(len(x))]
+
+
+def test_vectorize_gives_a_worn_yellow_centre_line_as_a_yellow_divider():
+    from bddmap.elements.vector import vectorize
+
+    grid, poses = _worn_centre_line_grid()
+
+    def centre_lines(cfg):
+        els, stats = vectorize(grid, poses, cfg)
+        return [e for e in els if e.cls == "divider" and abs(np.mean(np.asarray(e.geometry.coords)[:, 1]) + 6.0) < 0.3], els
+
+    found, els = centre_lines(ElementsConfig())
+    assert len(found) == 1 and found[0].attributes["color"] == "yellow" and found[0].geometry.length > 30.0
+    edges = [e for e in els if e.cls == "divider" and e not in found]
+    assert len(edges) == 2 and all(e.attributes["color"] == "white" for e in edges)  # the painted lines as before
+    off, els_off = centre_lines(ElementsConfig(faded_contrast=0.0))
+    assert off == [] and len([e for e in els_off if e.cls == "divider"]) == 2
+
+
+def test_vectorize_puts_the_boundary_at_the_curb_beyond_a_light_paved_shoulder():
+    """An evidence grid of a straight 6 m road (asphalt 80 between white edge lines at y = -5 and
+    -11 m), a paved shoulder 2 m wide beyond each (grey 112, above any road threshold), a curb
+    (150) and a sidewalk (135): the boundaries lie on the curbs, not on the edge lines."""
+    from bddmap.elements.vector import vectorize
+
+    H, W = 160, 400
+    y = -(np.arange(H) + 0.5) * 0.1
+    grey = np.full(H, 135.0)
+    grey[(y <= -2.8) & (y > -3.0)] = grey[(y <= -13.0) & (y > -13.2)] = 150.0
+    grey[(y <= -3.0) & (y > -13.0)] = 112.0
+    grey[(y <= -5.0) & (y >= -11.0)] = 80.0
+    edge = (np.abs(y + 5.0) < 0.1) | (np.abs(y + 11.0) < 0.1)
+    col = lambda v: np.repeat(np.asarray(v, np.float32)[:, None], W, 1)  # noqa: E731
+    seen = np.ones((H, W), bool)
+    grid = EvidenceGrid(0.1)
+    for _ in range(10):
+        grid.add(FrameEvidence(0, 0, seen, col(edge) > 0, np.zeros((H, W), bool), col(grey), col(np.full(H, 3.0)),
+                               col(grey + np.where(edge, 130.0, 0.0)), seen))
+    x = np.arange(1.0, 39.01, 0.5)
+    poses = np.c_[x, np.full(len(x), -6.5), np.zeros(len(x))]
+
+    def boundary_ys(cfg):
+        els, stats = vectorize(grid, poses, cfg)
+        return sorted(float(np.mean(np.asarray(e.geometry.coords)[:, 1])) for e in els if e.cls == "boundary"), stats
+
+    ys, stats = boundary_ys(ElementsConfig())
+    assert [e["paved"] for e in stats["edge_lines"]] == [True, True]
+    assert len(ys) == 2 and abs(ys[0] + 13.0) < 0.2 and abs(ys[1] + 3.0) < 0.2, ys  # on the curbs
+    ys_off, _ = boundary_ys(ElementsConfig(paved_shoulder_max=0.0))
+    assert len(ys_off) == 2 and abs(ys_off[0] + 11.0) < 0.5 and abs(ys_off[1] + 5.0) < 0.5, ys_off  # at the lines
