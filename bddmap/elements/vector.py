@@ -100,12 +100,18 @@ def _crossing_elements(crossings: list[Polygon]) -> list:
     return [("ped_crossing", poly, {"style": "zebra"}, confidence(poly.area, 0.8, 6.0)) for poly in crossings]
 
 
+def _pieces(cells: np.ndarray, g, cfg) -> list[dict]:
+    """The paint pieces of ``cells`` (:func:`paint_pieces`) at least ``min_piece_length`` long."""
+    res = g.resolution
+    _, pieces = paint_pieces(cells, g, max(2, int(round(cfg.min_piece_length * 0.1 / (res * res)))))
+    return [p for p in pieces if p["length"] >= cfg.min_piece_length]
+
+
 def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
     """Elements (dividers, ped_crossings, boundaries) of an evidence grid; plus stats."""
     ras, stats = _rasters(grid, poses, cfg)
     res = ras.g.resolution
-    _, pieces = paint_pieces(ras.paint, ras.g, max(2, int(round(cfg.min_piece_length * 0.1 / (res * res)))))
-    pieces = [p for p in pieces if p["length"] >= cfg.min_piece_length]
+    pieces = _pieces(ras.paint, ras.g, cfg)
     stats["pieces"] = len(pieces)
     crossings, used = find_crossings(pieces, cfg, ras.d, ras.g)
     line_pieces = [p for i, p in enumerate(pieces) if i not in used]
@@ -115,8 +121,7 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
     if faded.any():  # worn yellow lines: their pieces join the dividers' (not the road's edge lines)
         stats["faded_yellow_m2"] = round(float(faded.sum()) * res * res, 1)
         # faded cells lie apart from the paint (faded_clearance): their pieces are pieces of their own
-        _, more = paint_pieces(faded, ras.g, max(2, int(round(cfg.min_piece_length * 0.1 / (res * res)))))
-        more = [p for p in more if p["length"] >= cfg.min_piece_length]
+        more = _pieces(faded, ras.g, cfg)
         if more:
             d_yellow = {**ras.d, "yellow": np.where(faded, np.uint8(255), ras.d["yellow"])}
             items = divider_chains(line_pieces + more, d_yellow, crossings, res, cfg)
