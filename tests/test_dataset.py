@@ -28,7 +28,9 @@ def source(tmp_path_factory, synth_clip):
     root = tmp_path_factory.mktemp("bdd")
     (root / "videos").mkdir()
     (root / "info").mkdir()
-    for seed, scen in ((11, "straight"), (12, "curve")):
+    # seed 14's straight clip calibrates with margin (13-16 key frames of the 5 needed, at crf 20-26);
+    # the curve is at the threshold (5) and may go either way: the tests only need one accepted clip
+    for seed, scen in ((14, "straight"), (12, "curve")):
         s = synth_clip(seed=seed, scenario=scen, **CLIP)
         shutil.copy(s.video, root / "videos")
         shutil.copy(s.info, root / "info")
@@ -60,7 +62,7 @@ def test_batch_isolates_failures_and_resumes(source, tmp_path, capsys):
     assert rows["11111111-noinfo00"][:2] == ("rejected", "no_info")
     assert rows["00000000-badvideo"][0] == "failed" and rows["00000000-badvideo"][1] == "input_error"
     accepted = [c for c, r in rows.items() if r[0] == "accepted"]
-    assert accepted, rows  # the checks below run on the accepted clips (the 192x108 curve has no key frames)
+    assert accepted, rows  # the checks below run on the accepted clips
     assert f"{len(accepted)} of 4 clips accepted" in out
     summary = (ds / "summary.md").read_text()
     assert f"{len(accepted)} of 4 clips accepted" in summary and "no_info" in summary
@@ -276,7 +278,7 @@ def test_clips_left_out_of_a_run_keep_their_rows_and_sides(synth_clip, tmp_path)
     videos, info = tmp_path / "videos", tmp_path / "info"
     videos.mkdir()
     info.mkdir()
-    for seed in (11, 13):  # two straight clips: both accepted, one val and one train
+    for seed in (14, 15):  # two straight clips, both accepted with margin (9-16 key frames): one val, one train
         s = synth_clip(seed=seed, scenario="straight", **CLIP)
         shutil.copy(s.video, videos)
         shutil.copy(s.info, info)

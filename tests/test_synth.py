@@ -13,8 +13,9 @@ from bddmap.core import geometry as G
 from bddmap.core import schemas
 from bddmap.core.errors import BddmapError
 from bddmap.cli import main
-from bddmap.synth import SynthConfig, generate, plan
+from bddmap.synth import SynthConfig, generate, plan, render_frames
 from bddmap.synth.gps import gauss_markov, lag1_autocorr
+from bddmap.synth.video import VideoWriter, libx264_available
 
 # Keys, key order and value types of the real BDD100K info files (the two fixtures in
 # ../shared/fixtures/bdd100k_info agree on all of them); test_info_matches_real_fixture
@@ -247,6 +248,21 @@ def test_deterministic_per_seed(tmp_path):
     fa, fb = decode(a.video), decode(b.video)
     assert len(fa) == len(fb) == 60 and all(np.array_equal(x, y) for x, y in zip(fa, fb))
     assert plan(SynthConfig(seed=8, duration=2.0)).clip_id != a.clip_id
+
+
+@pytest.mark.skipif(not libx264_available(), reason="PyAV without libx264")
+def test_encoder_gives_the_same_bytes_every_time(tmp_path):
+    """The same frames encoded five times in one process give one file.  With x264's macroblock
+    tree on, the AVX-512 build in PyAV's wheels gave 2-5 different files here for these frames
+    (an 11 s clip at 192x108), which moved a test clip's calibration across its threshold."""
+    frames = list(render_frames(plan(SynthConfig(seed=11, scenario="straight", duration=11.0, width=192, height=108, vehicles=0))))
+    files = set()
+    for k in range(5):
+        with VideoWriter(tmp_path / f"{k}.mov", 192, 108, 30, "libx264", "veryfast", 23) as vw:
+            for f in frames:
+                vw.write(f)
+        files.add((tmp_path / f"{k}.mov").read_bytes())
+    assert len(files) == 1
 
 
 # ----------------------------------------------------------------------------- GPS

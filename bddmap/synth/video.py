@@ -1,7 +1,10 @@
 """H.264 video out (PyAV ``libx264``, yuv420p, ``.mov``), OpenCV ``mp4v`` as the fallback.
 
-x264 runs with a fixed thread count so the same frames give the same bytes on any
-machine.  OpenCV's ``VideoCapture`` reads the result back with the right frame
+x264 runs with a fixed thread count and without its macroblock tree (``mbtree=0``), so the
+same frames give the same bytes on every run: with the tree on, the AVX-512 build of x264
+in PyAV's wheels gave different pictures (mean 1 grey level) for the same frames from one
+encode to the next in the same process, enough to move a small test clip's calibration
+across its key-frame threshold.  OpenCV's ``VideoCapture`` reads the result back with the right frame
 count and frame rate.
 """
 
@@ -39,7 +42,7 @@ class VideoWriter:
             st = self._container.add_stream("libx264", rate=fps)
             st.width, st.height = self.size
             st.pix_fmt = "yuv420p"
-            st.options = {"preset": preset, "crf": str(int(crf))}
+            st.options = {"preset": preset, "crf": str(int(crf)), "x264-params": "mbtree=0"}
             st.codec_context.thread_count = X264_THREADS
             self._stream = st
         elif encoder == "mp4v":
