@@ -334,7 +334,9 @@ def test_a_lane_bounded_by_one_line_and_the_curb_calibrates(synth_clip, tmp_path
     inl = [k for k in doc["key_frame_estimates"] if k["inlier"]]
     assert len(inl) >= 5 and sum(k.get("road_edge", False) for k in inl) > len(inl) / 2
     assert doc["candidates"]["road_edge_pairs"] > 0 and doc["method"]["road_edge_key_frames"] > len(inl) / 2
-    assert "road edge" in doc["quality"]["gps_to_visual_speed"]["why"]
+    sc = doc["quality"]["gps_to_visual_speed"]
+    assert "road edge" in sc["why"] and sc["median"] is None
+    assert sc["frames_decoded"] > 0 and sc["seconds"] > 0  # measured, only no verdict: its cost is on record
     assert "GPS speed" not in err
     if doc["method"]["height_source"] == "lane_width":
         assert "road edge" in doc["quality"]["height"]["warning"] and "give --height" in err

@@ -179,3 +179,71 @@ def test_a_lagging_gps_is_measured_warned_and_fixed_with_gps_lag(synth_clip, tmp
     assert error() < 0.3 * before
     traj = json.loads((out / "trajectory.json").read_text())
     assert traj["produced_by"]["config"]["trajectory"]["gps_lag_s"] == lag["seconds"]
+
+
+# ------------------------------------------------------------------ the second look at the candidates
+def _calibration_inputs(clip, info: Path, root: Path) -> dict:
+    """``calibrate``'s keyword arguments for ``clip`` with ``info``: ingested and its trajectory built."""
+    from bddmap.ingest.stage import ingest
+    from bddmap.trajectory.stage import run_stage as run_trajectory
+
+    ing = ingest(clip.video, info=info, clip_dir=root)
+    m = ing.manifest
+    return dict(image_size=(m["width"], m["height"]), trajectory=run_trajectory(ing.clip).trajectory,
+                rotation=m["rotation"], frame_count=m["frame_count"], fps=m["fps"])
+
+
+#: candidates too few for 5 key frames at the first look (3 candidates, 1 % of the frames decoded)
+NARROW = dict(max_candidates=3, decode_budget=0.01)
+
+
+def test_a_second_look_at_more_candidates_calibrates_what_the_first_rejects(synth_clip, tmp_path):
+    from bddmap.calibration.config import CalibrationConfig
+    from bddmap.calibration.stage import calibrate
+    from bddmap.core.errors import RejectedClip
+
+    clip = synth_clip(**CLIP)
+    cam = json.loads(Path(clip.camera).read_text())
+    kw = _calibration_inputs(clip, Path(clip.info), tmp_path / "clip")
+    lw = lane_width(clip)
+    with pytest.raises(RejectedClip) as e:
+        calibrate(clip.video, config=CalibrationConfig(**NARROW, candidates_retry=1.0, lane_width=lw), **kw)
+    assert e.value.reason == "no_key_frames" and e.value.details["key_frames"] < 5
+    assert "first_look_key_frames" not in e.value.details  # no second look
+    cal = calibrate(clip.video, config=CalibrationConfig(**NARROW, candidates_retry=8.0, lane_width=lw), **kw)
+    retry = cal.method["candidates_retry"]
+    assert retry["first_look_key_frames"] < 5 <= cal.spread["n_key_frames"] and retry["max_candidates"] == 24
+    assert abs(cal.yaw_deg - cam["yaw_deg"]) <= 0.3 and abs(cal.pitch_deg - cam["pitch_deg"]) <= 0.3
+    assert cal.quality["gps_to_visual_speed"]["agrees"] is True
+    # the clips that calibrate at the first look are untouched: no second look, no record of one
+    plain = calibrate(clip.video, config=CalibrationConfig(lane_width=lw), **kw)
+    assert "candidates_retry" not in plain.method
+
+
+def test_a_second_look_that_the_gps_speed_contradicts_is_rejected(synth_clip, tmp_path):
+    """GPS speeds 1.5 x the truth: at the first look the clip calibrates with a warning (the
+    scale check's); a calibration found only at the second look is not trusted."""
+    from bddmap.calibration.config import CalibrationConfig
+    from bddmap.calibration.stage import calibrate
+    from bddmap.core.errors import RejectedClip
+
+    clip = synth_clip(**CLIP)
+    info = scaled_info(Path(clip.info), tmp_path / "scaled.json", 1.5)
+    kw = _calibration_inputs(clip, info, tmp_path / "clip")
+    lw = lane_width(clip)
+    first = calibrate(clip.video, config=CalibrationConfig(lane_width=lw), **kw)
+    assert first.quality["gps_to_visual_speed"]["agrees"] is False
+    with pytest.raises(RejectedClip) as e:
+        calibrate(clip.video, config=CalibrationConfig(**NARROW, candidates_retry=8.0, lane_width=lw), **kw)
+    d = e.value.details
+    assert e.value.reason == "no_key_frames" and d["first_look_key_frames"] < 5 <= d["second_look_key_frames"]
+    assert d["second_look_gps_to_visual_speed"] == pytest.approx(1.5, rel=0.05) and "not the ego lane" in str(e.value)
+
+
+def test_candidates_retry_below_one_is_refused():
+    from bddmap.calibration.config import CalibrationConfig
+    from bddmap.core.errors import InputError
+
+    assert CalibrationConfig(candidates_retry=1.0).check().candidates_retry == 1.0
+    with pytest.raises(InputError, match="candidates_retry"):
+        CalibrationConfig(candidates_retry=0.5).check()

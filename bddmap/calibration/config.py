@@ -34,6 +34,7 @@ class CalibrationConfig:
     candidate_step: int = 4  # frames at least between candidates (x264's default GOP has a P-frame every 4)
     decode_budget: float = 0.08  # at most this fraction of the clip's frames is decoded (B-frames are skipped)
     max_candidates: int = 16  # at most this many candidates are examined, spread over the GOPs
+    candidates_retry: float = 3.0  # too few key frames: once more with this x max_candidates and decode_budget (1: off)
     max_key_frames: int = 40  # with a lanes file (nothing to decode): stop after this many line pairs
     min_key_frames: int = 5  # fewer: the clip is rejected (no_key_frames)
     # key frames
@@ -72,4 +73,6 @@ class CalibrationConfig:
             raise InputError(f"lane width must be positive, got {self.lane_width}")
         if self.height is not None and not self.height > 0:
             raise InputError(f"camera height must be positive, got {self.height}")
+        if not self.candidates_retry >= 1:
+            raise InputError(f"candidates_retry must be at least 1 (1: no second look), got {self.candidates_retry}")
         return self

@@ -16,7 +16,10 @@ recorded here, the output in ``data_spec/schemas/calibration.schema.json``):
    ``candidate_step`` apart as candidates, at most ``max_candidates`` spread over the
    groups and ``decode_budget`` x the clip's frames decoded.  Grey (Y plane) frames
    only: no colour conversion.  With ``--lanes FILE`` nothing is decoded: the file's
-   frames (``candidate_step`` apart, spread over the clip) are the candidates.
+   frames (``candidate_step`` apart, spread over the clip) are the candidates.  Too few
+   key frames from the video: a second look at ``candidates_retry`` x as many
+   candidates and budget (:func:`_calibrate`; kept only where step 9 does not
+   contradict it, :func:`_trusted`).
 3. **Lane lines** per candidate: :class:`bddmap.calibration.lane_detector.LaneDetector` (or the file),
    the ego lane's left and right line, each fitted by a straight image line.  The
    built-in detector's road rows start below the horizon its first six frames show,
@@ -160,8 +163,28 @@ def calibrate(
     args = (video, image_size, trajectory)
     rest = (lanes, rotation, frame_count, fps, quiet)
     if not cfg.focal_auto:
-        return _calibrate(*args, cfg, *rest)
-    return _auto_focal(args, rest, cfg)
+        return _trusted(_calibrate(*args, cfg, *rest), cfg)
+    return _trusted(_auto_focal(args, rest, cfg), cfg)
+
+
+def _trusted(cal: Calibration, cfg: CalibrationConfig) -> Calibration:
+    """``cal``, unless its key frames came from the second look at the candidates and its scale
+    check disagrees with the GPS speed: the wider look finds more pairs that are not the ego
+    lane's (a bright curb taken for paint), and a clip rejected at the first look is not
+    accepted on a calibration that the GPS contradicts (``no_key_frames``)."""
+    retry = cal.method.get("candidates_retry")
+    sc = (cal.quality or {}).get("gps_to_visual_speed") or {}
+    if not retry or sc.get("agrees") is not False:
+        return cal
+    n = retry["first_look_key_frames"]
+    raise RejectedClip(
+        f"only {n} key frames with two straight ego-lane lines (need {cfg.min_key_frames}); a second look found "
+        f"{cal.spread['n_key_frames']}, but its GPS / visual speed {sc['median']:.2f} says they are not the ego lane's",
+        reason="no_key_frames", stage=STAGE,
+        details={"key_frames": n, "min_key_frames": cfg.min_key_frames, "first_look_key_frames": n,
+                 "second_look_key_frames": int(cal.spread["n_key_frames"]), "second_look_gps_to_visual_speed": sc["median"],
+                 **{k: v for k, v in cal.candidates.items() if isinstance(v, int) and k != "key_frames"}},
+    )
 
 
 def _auto_focal(args, rest, cfg: CalibrationConfig) -> Calibration:
@@ -211,7 +234,37 @@ def _focal_rounds(args, rest, probe_cfg: CalibrationConfig, W: int, rec: dict) -
 
 def _calibrate(video, image_size, trajectory, cfg: CalibrationConfig, lanes, rotation: int, frame_count, fps,
                quiet: bool) -> Calibration:
-    """One calibration at ``cfg.focal`` (``calibrate`` without step 10; the same arguments)."""
+    """One calibration at ``cfg.focal`` (``calibrate`` without step 10; the same arguments).
+
+    With too few key frames from the video (``no_key_frames``), the candidates are read once
+    more, ``candidates_retry`` x as many within as many x the decode budget (a short clip, a
+    lane bounded by a curb, few straight stretches): the clips that calibrate at the first
+    look are untouched, and only those that would be rejected pay for the second.  The
+    second look's calibration or rejection is the result; ``method.candidates_retry`` (or
+    the rejection's ``first_look_key_frames``) says it took place."""
+    args = (video, image_size, trajectory)
+    rest = (lanes, rotation, frame_count, fps, quiet)
+    try:
+        return _calibrate_once(*args, cfg, *rest)
+    except RejectedClip as first:
+        k = float(cfg.candidates_retry)
+        if first.reason != "no_key_frames" or lanes is not None or k <= 1:
+            raise
+        n_first = int((first.details or {}).get("key_frames", 0))
+    wide = replace(cfg, max_candidates=int(round(cfg.max_candidates * k)), decode_budget=min(1.0, cfg.decode_budget * k))
+    try:
+        cal = _calibrate_once(*args, wide, *rest)
+    except RejectedClip as second:
+        second.details["first_look_key_frames"] = n_first
+        raise
+    retry = {"factor": k, "first_look_key_frames": n_first, "max_candidates": wide.max_candidates,
+             "decode_budget": round(wide.decode_budget, 4)}
+    return replace(cal, method={**cal.method, "candidates_retry": retry})
+
+
+def _calibrate_once(video, image_size, trajectory, cfg: CalibrationConfig, lanes, rotation: int, frame_count, fps,
+                    quiet: bool) -> Calibration:
+    """One look at the candidates of ``cfg`` (see :func:`_calibrate`)."""
     t0 = time.perf_counter()
     if image_size is None or fps is None or frame_count is None:
         meta = probe(video)
@@ -441,7 +494,8 @@ def _check_scale(cal: Calibration, sampler, read: _Candidates, trajectory, cfg: 
     rec = {**head, **rec}
     if source == "lane_width" and road_edge_lane(cal.key_frames):  # the lag holds (the ratio divides out)
         rec = {**head, "pairs": rec["pairs"], "median": None, "agrees": None,
-               "why": "the ego lane is bounded by a road edge: its width is no lane's (give --height to check)"}
+               "why": "the ego lane is bounded by a road edge: its width is no lane's (give --height to check)",
+               "frames_decoded": rec["frames_decoded"], "seconds": rec["seconds"]}
     lag["applied_s"] = float(trajectory.report.get("gps_lag_s", 0.0))  # the --gps-lag the trajectory was built with
     cal = replace(cal, quality={**cal.quality, "gps_to_visual_speed": rec, "gps_lag": lag})
     if cfg.strict and rec["agrees"] is False:
