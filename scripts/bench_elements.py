@@ -57,15 +57,19 @@ from bddmap.elements.ruler import measure_clip, pool
 from bddmap.metrics.vector import chamfer_ap, chamfer_ap_scenes
 from bddmap.pipeline import process_clip
 from bddmap.pixelmap import stage as pixelmap
-from bddmap.synth import SCENARIOS, SynthConfig, generate
+from bddmap.synth import SCENARIOS, SynthConfig, generate, is_current
 from bddmap.synth.options import add_synth_options, size_text, synth_config
 from benchlib import print_load  # noqa: E402  (scripts/benchlib.py)
 
 
 def make_clip(root: Path, config: SynthConfig) -> str:
-    """The clip under ``root`` (generated with ``config`` when there is none); returns its id."""
+    """The clip under ``root`` (generated with ``config`` when there is none, or when the one there
+    was encoded otherwise than ``generate`` encodes today); returns its id."""
     if (root / "videos").is_dir() and any((root / "videos").glob("*.mov")):
-        return next((root / "videos").glob("*.mov")).stem
+        cid = next((root / "videos").glob("*.mov")).stem
+        if is_current(root / "truth" / cid / "synth.json"):
+            return cid
+        return generate(root, config, overwrite=True).clip_id
     return generate(root, config).clip_id
 
 

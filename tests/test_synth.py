@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import re
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -556,3 +557,29 @@ def test_real_footage_options_change_only_what_they_name():
     assert parked and all(v.offset + v.width / 2 <= p2.world.spine.right_edge + 0.2 + 1e-9 for v in parked)
     with pytest.raises(BddmapError, match="paint_wear"):
         dataclasses.replace(base, paint_wear=1.5).check()
+
+
+@pytest.mark.skipif(not libx264_available(), reason="PyAV without libx264")
+def test_the_truth_names_the_encoding_and_caches_remake_other_clips(tmp_path):
+    """``synth.json`` records x264's parameters; ``is_current`` (what the benches' ``--cache``
+    asks before reusing a clip) is false for a clip encoded otherwise, and ``cached_clip`` makes
+    such a clip again."""
+    import argparse
+
+    from bddmap.synth import is_current
+    from bddmap.synth.options import cached_clip
+    from bddmap.synth.video import X264_PARAMS
+
+    args = argparse.Namespace(size=(192, 108), duration=2.0)
+    rec = cached_clip(tmp_path, 3, "straight", args)
+    doc = json.loads(Path(rec["synth"]).read_text())
+    assert doc["video"]["x264_params"] == X264_PARAMS and is_current(rec["synth"])
+    video = Path(rec["video"])
+    first = video.stat().st_mtime_ns
+    assert cached_clip(tmp_path, 3, "straight", args) == rec and video.stat().st_mtime_ns == first  # reused
+    del doc["video"]["x264_params"]  # as a clip of an older bddmap
+    Path(rec["synth"]).write_text(json.dumps(doc))
+    assert not is_current(rec["synth"]) and not is_current(tmp_path / "missing.json")
+    again = cached_clip(tmp_path, 3, "straight", args)
+    assert again["clip_id"] == rec["clip_id"] and is_current(again["synth"])
+    assert Path(again["video"]).stat().st_mtime_ns != first  # made again

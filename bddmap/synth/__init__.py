@@ -22,6 +22,7 @@ JSON and identical decoded frames.
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import tempfile
@@ -50,7 +51,7 @@ from .truth import FrameChange, poses_json
 from .vehicles import Vehicle, draw_vehicles, plan_parked, plan_vehicles
 from .world import World, build_world, draw_spec, junction_zones
 
-__all__ = ["SynthConfig", "SynthPlan", "SynthResult", "SCENARIOS", "FPS", "plan", "generate", "render_frames"]
+__all__ = ["SynthConfig", "SynthPlan", "SynthResult", "SCENARIOS", "FPS", "plan", "generate", "render_frames", "is_current"]
 
 
 @dataclass(frozen=True)
@@ -309,6 +310,19 @@ def generate(out_dir: str | os.PathLike, config: SynthConfig = SynthConfig(), *,
                        encoder=encoder, seconds=time.perf_counter() - t0)
 
 
+def is_current(synth_path: str | os.PathLike) -> bool:
+    """Whether the clip whose truth ``synth.json`` this is was encoded as :func:`generate` encodes
+    today (``video.x264_params``); a cache of clips (the benches' ``--cache``) regenerates the others."""
+    try:
+        doc = json.loads(Path(synth_path).read_text())
+    except (OSError, ValueError):
+        return False
+    v = doc.get("video") if isinstance(doc, dict) else None
+    if not isinstance(v, dict):
+        return False
+    return v.get("encoder") != "libx264" or v.get("x264_params") == video_out.X264_PARAMS
+
+
 def synth_json(p: SynthPlan, encoder: str, renderer=None) -> dict:
     """Everything else the truth needs: config, seed, world and drive summaries, GPS error."""
     fc = p.to_truth
@@ -364,7 +378,8 @@ def synth_json(p: SynthPlan, encoder: str, renderer=None) -> dict:
             "fixes": fixes,
             "stats": gps.stats(),
         },
-        "video": {"encoder": encoder, "container": "mov", "pix_fmt": "yuv420p"},
+        "video": {"encoder": encoder, "container": "mov", "pix_fmt": "yuv420p",
+                  "x264_params": video_out.X264_PARAMS if encoder == "libx264" else None},
     }
     if renderer is not None:
         out["render"] = {

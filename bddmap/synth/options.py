@@ -15,7 +15,7 @@ import shutil
 from pathlib import Path
 
 from ..core import validate as V
-from . import generate
+from . import generate, is_current
 from .config import SCENARIOS, SynthConfig
 
 
@@ -55,7 +55,7 @@ def cached_clip(cache: Path, seed: int, scenario: str, args: argparse.Namespace,
     done = d / "done.json"
     if done.is_file():
         rec = json.loads(done.read_text())
-        if "poses" in rec and "synth" in rec:
+        if "poses" in rec and "synth" in rec and is_current(rec["synth"]):  # else encoded otherwise: made again
             return rec
     if d.exists():
         shutil.rmtree(d)

@@ -19,6 +19,9 @@ import numpy as np
 from ..core.errors import BddmapError
 
 X264_THREADS = 4
+#: x264's own parameters: no macroblock tree (see the module docstring).  Recorded in the truth's
+#: ``synth.json`` (``video.x264_params``), so that a clip encoded otherwise is known (``is_current``)
+X264_PARAMS = "mbtree=0"
 
 
 def libx264_available() -> bool:
@@ -42,7 +45,7 @@ class VideoWriter:
             st = self._container.add_stream("libx264", rate=fps)
             st.width, st.height = self.size
             st.pix_fmt = "yuv420p"
-            st.options = {"preset": preset, "crf": str(int(crf)), "x264-params": "mbtree=0"}
+            st.options = {"preset": preset, "crf": str(int(crf)), "x264-params": X264_PARAMS}
             st.codec_context.thread_count = X264_THREADS
             self._stream = st
         elif encoder == "mp4v":
