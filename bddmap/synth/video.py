@@ -1,11 +1,12 @@
 """H.264 video out (PyAV ``libx264``, yuv420p, ``.mov``), OpenCV ``mp4v`` as the fallback.
 
 x264 runs with a fixed thread count and without its macroblock tree (``mbtree=0``), so the
-same frames give the same bytes on every run: with the tree on, the AVX-512 build of x264
-in PyAV's wheels gave different pictures (mean 1 grey level) for the same frames from one
-encode to the next in the same process, enough to move a small test clip's calibration
-across its key-frame threshold.  OpenCV's ``VideoCapture`` reads the result back with the right frame
-count and frame rate.
+same frames give the same bytes on every run on one machine: with the tree on, x264's
+AVX-512 code (PyAV's wheels, on a CPU that has it) gave different pictures (mean 1 grey
+level) for the same frames from one encode to the next in the same process, enough to
+move a small test clip's calibration across its key-frame threshold.  Other CPUs' code
+paths may still give other bytes.  OpenCV's ``VideoCapture`` reads the result back with
+the right frame count and frame rate.
 """
 
 from __future__ import annotations
