@@ -173,6 +173,18 @@ _SYNTH_CLIPS: dict = {}
 SYNTH_SMALL = {"duration": 3.0, "width": 320, "height": 180}
 
 
+def calibration_inputs(video, info, clip_root) -> dict:
+    """``bddmap.calibration.stage.calibrate``'s keyword arguments for ``video`` with ``info``: the
+    clip ingested into ``clip_root`` and its trajectory built (as ``bddmap calibrate`` does)."""
+    from bddmap.ingest.stage import ingest
+    from bddmap.trajectory.stage import run_stage as run_trajectory
+
+    ing = ingest(video, info=info, clip_dir=clip_root)
+    m = ing.manifest
+    return dict(image_size=(m["width"], m["height"]), trajectory=run_trajectory(ing.clip).trajectory,
+                rotation=m["rotation"], frame_count=m["frame_count"], fps=m["fps"])
+
+
 def make_synth_clip(tmp_path_factory, **config):
     """A synthetic clip (``bddmap.synth.SynthResult``), generated once per test session
     and config.  Defaults: 3 s at 320x180 (``SYNTH_SMALL``); any ``SynthConfig`` field

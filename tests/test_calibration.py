@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import write_road_video, write_straight_info
+from conftest import calibration_inputs, write_road_video, write_straight_info
 
 from bddmap.core import geometry as G
 from bddmap.calibration.bev_solve import bev_line_angles, bev_residuals, ground_line, solve_closed_form, solve_key_frame
@@ -319,8 +319,6 @@ def test_a_lane_bounded_by_one_line_and_the_curb_calibrates(synth_clip, tmp_path
     the targets; neither the lane-width prior's height nor a scale check on it is trusted (the width is
     no lane's): the summary says so instead of warning about the GPS.  Without road edges: rejected."""
     from bddmap.calibration.lane_detector import DetectorConfig
-    from bddmap.ingest.stage import ingest
-    from bddmap.trajectory.stage import run_stage as run_trajectory
 
     clip = synth_clip(seed=2, duration=12.0, width=320, height=180, scenario="straight", edge_lines=False)
     cam = json.loads(Path(clip.camera).read_text())
@@ -340,11 +338,7 @@ def test_a_lane_bounded_by_one_line_and_the_curb_calibrates(synth_clip, tmp_path
     assert "GPS speed" not in err
     if doc["method"]["height_source"] == "lane_width":
         assert "road edge" in doc["quality"]["height"]["warning"] and "give --height" in err
-    ing = ingest(clip.video, info=clip.info, clip_dir=tmp_path / "again")
-    traj = run_trajectory(ing.clip).trajectory
-    m = ing.manifest
     cfg = CalibrationConfig(detector=DetectorConfig(road_edges=False))
     with pytest.raises(RejectedClip) as e:
-        calibrate(clip.video, image_size=(m["width"], m["height"]), trajectory=traj, config=cfg,
-                  rotation=m["rotation"], frame_count=m["frame_count"], fps=m["fps"])
+        calibrate(clip.video, config=cfg, **calibration_inputs(clip.video, clip.info, tmp_path / "again"))
     assert e.value.reason == "no_key_frames"

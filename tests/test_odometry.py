@@ -9,6 +9,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from conftest import calibration_inputs
 
 from bddmap.calibration.candidates import _FrameSampler
 from bddmap.calibration.odometry import GroundOdometry, OdometryConfig, frame_pairs, measure_pairs, read_runs
@@ -182,17 +183,6 @@ def test_a_lagging_gps_is_measured_warned_and_fixed_with_gps_lag(synth_clip, tmp
 
 
 # ------------------------------------------------------------------ the second look at the candidates
-def _calibration_inputs(clip, info: Path, root: Path) -> dict:
-    """``calibrate``'s keyword arguments for ``clip`` with ``info``: ingested and its trajectory built."""
-    from bddmap.ingest.stage import ingest
-    from bddmap.trajectory.stage import run_stage as run_trajectory
-
-    ing = ingest(clip.video, info=info, clip_dir=root)
-    m = ing.manifest
-    return dict(image_size=(m["width"], m["height"]), trajectory=run_trajectory(ing.clip).trajectory,
-                rotation=m["rotation"], frame_count=m["frame_count"], fps=m["fps"])
-
-
 #: candidates too few for 5 key frames at the first look (3 candidates, 1 % of the frames decoded)
 NARROW = dict(max_candidates=3, decode_budget=0.01)
 
@@ -204,7 +194,7 @@ def test_a_second_look_at_more_candidates_calibrates_what_the_first_rejects(synt
 
     clip = synth_clip(**CLIP)
     cam = json.loads(Path(clip.camera).read_text())
-    kw = _calibration_inputs(clip, Path(clip.info), tmp_path / "clip")
+    kw = calibration_inputs(clip.video, clip.info, tmp_path / "clip")
     lw = lane_width(clip)
     with pytest.raises(RejectedClip) as e:
         calibrate(clip.video, config=CalibrationConfig(**NARROW, candidates_retry=1.0, lane_width=lw), **kw)
@@ -229,7 +219,7 @@ def test_a_second_look_that_the_gps_speed_contradicts_is_rejected(synth_clip, tm
 
     clip = synth_clip(**CLIP)
     info = scaled_info(Path(clip.info), tmp_path / "scaled.json", 1.5)
-    kw = _calibration_inputs(clip, info, tmp_path / "clip")
+    kw = calibration_inputs(clip.video, info, tmp_path / "clip")
     lw = lane_width(clip)
     first = calibrate(clip.video, config=CalibrationConfig(lane_width=lw), **kw)
     assert first.quality["gps_to_visual_speed"]["agrees"] is False

@@ -22,7 +22,6 @@ JSON and identical decoded frames.
 
 from __future__ import annotations
 
-import json
 import os
 import queue
 import tempfile
@@ -36,8 +35,8 @@ import numpy as np
 from .. import __version__
 from ..core import annotation
 from ..core import geometry as G
-from ..core.errors import BddmapError
-from ..core.io import atomic_path, write_json
+from ..core.errors import BddmapError, InputError
+from ..core.io import atomic_path, read_json, write_json
 from ..core.progress import progress
 from ..core.schemas import validate
 from . import rng as R
@@ -314,8 +313,8 @@ def is_current(synth_path: str | os.PathLike) -> bool:
     """Whether the clip whose truth ``synth.json`` this is was encoded as :func:`generate` encodes
     today (``video.x264_params``); a cache of clips (the benches' ``--cache``) regenerates the others."""
     try:
-        doc = json.loads(Path(synth_path).read_text())
-    except (OSError, ValueError):
+        doc = read_json(synth_path, "synth.json")
+    except InputError:
         return False
     v = doc.get("video") if isinstance(doc, dict) else None
     if not isinstance(v, dict):
