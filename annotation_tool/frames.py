@@ -21,6 +21,7 @@ from bddmap.core.geometry import PixelmapGrid, project_ego_points, transform_poi
 from bddmap.core.io import read_image
 from bddmap.core.video import VideoReader
 from bddmap.pixelmap.ipm import PixelmapConfig, ipm_footprint
+from bddmap.pixelmap.stage import map_poses
 
 __all__ = ["FrameHit", "FrameLocator"]
 
@@ -105,7 +106,8 @@ class FrameLocator:
             frame_count = int(manifest["frame_count"])
         except InputError:
             pass
-        return cls(pm.grid, source, traj.poses, traj.t, cal.K, cal.camera_from_ego, (cal.width, cal.height_px), fp,
+        poses, _ = map_poses(clip, traj.poses, pm.meta)  # the refined poses where --refine drew the map
+        return cls(pm.grid, source, poses, traj.t, cal.K, cal.camera_from_ego, (cal.width, cal.height_px), fp,
                    hood_rows=hood, frame_step=cfg.frame_step, start_ms=None if traj.origin is None else traj.start_ms, video=video,
                    frame_count=frame_count, view_range=view_range)
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import subprocess
 import sys
 from dataclasses import replace
@@ -44,7 +43,7 @@ from bddmap.pixelmap.ipm import PixelmapConfig
 from bddmap.pixelmap.stage import run_stage
 from bddmap.pixelmap.quality import marking_alignment
 from bddmap.synth.options import add_synth_options, synth_argv
-from benchlib import print_load  # noqa: E402  (scripts/benchlib.py)
+from benchlib import copy_clip, print_load  # noqa: E402  (scripts/benchlib.py)
 
 SETTINGS = {"default": [], "poor": ["--gps-sigma", "4", "--gps-tau", "10"]}
 
@@ -86,17 +85,6 @@ def map_quality(clip: ClipDir, truth: Annotation) -> dict:
     img = cv2.imread(str(clip.path("pixelmap")))
     src = cv2.imread(str(clip.path("pixelmap_source")), cv2.IMREAD_UNCHANGED)
     return marking_alignment(img, src, g, truth)
-
-
-def copy_clip(src: Path, dst: Path) -> ClipDir:
-    if dst.exists():
-        shutil.rmtree(dst)
-    shutil.copytree(src, dst)
-    m = json.loads((dst / "clip.json").read_text())
-    for key in ("video", "info"):
-        m[key] = str((src / m[key]).resolve())
-    (dst / "clip.json").write_text(json.dumps(m, indent=1))
-    return ClipDir(dst)
 
 
 def use_true_calibration(clip: ClipDir, root: Path, cid: str) -> int:

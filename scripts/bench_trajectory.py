@@ -8,6 +8,27 @@ in total: per-frame position RMSE against the raw GPS fixes' RMSE, and the yaw
 RMSE while moving faster than 4 m/s (targets: below raw GPS; <= 2 deg).
 
     .venv/bin/python scripts/bench_trajectory.py [--seeds 30] [--quirks]
+
+``--vision``: GPS + vision (issue 28, item 7) against GPS alone, on rendered clips.  For
+``--clips`` synthetic clips (seeds ``--seed``..., the scenarios in turn) the whole pipeline
+runs with the GPS (``process_clip``); the clip folder is then copied twice and the pixel-map
+stage alone run again on each (so both are timed alike): once with the GPS poses, once with
+the poses fused from the GPS trajectory and the frames' ground-plane registrations
+(``build-pixelmap --refine``: the pose graph of ``bddmap/pixelmap/refine.py``, the visual
+odometry's pair registration as relative constraints, the GPS as absolute ones).  Per map,
+the median |offset| (m) of its painted lines (``marking_alignment``) from the true lines
+carried onto the map's poses three ways:
+
+* ``local``: by a rigid fit of the poses to the truth per 30 m of road (``windowed_truth``:
+  what is left is the map's own distortion at a BEV sample's scale); the fusion's verdict;
+* ``rigid``: by one rigid fit for the whole clip (keeps the slow drift within the clip);
+* ``drawn``: as the map's own poses draw them (``truth_as_drawn``, the reviewer's ruler: the
+  frame that wrote a marking and the pose nearest it share most of their error).
+
+The fusion would be on by default only if it is better than the GPS alone on at least 90 %
+of the held-out clips (seeds 100 on; the refinement was tuned on seeds 1-4).
+
+    .venv/bin/python scripts/bench_trajectory.py --vision [--clips 12 --seed 100] [--cache DIR] [--json OUT]
 """
 
 from __future__ import annotations
@@ -16,24 +37,41 @@ import argparse
 import json
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
+from scipy.spatial import cKDTree
+from shapely.geometry import LineString, Polygon
 
 from bddmap import synth
+from bddmap.core.annotation import load_annotation
+from bddmap.core.clipdir import ClipDir
 from bddmap.core.errors import RejectedClip
+from bddmap.elements.evaluate import truth_as_drawn
+from bddmap.pipeline import PipelineConfig, process_clip
+from bddmap.pixelmap import stage as pixelmap
+from bddmap.pixelmap.quality import marking_alignment
 from bddmap.core.geometry import wrap_angle
 from bddmap.ingest.info import read_info
 from bddmap.trajectory.stage import compute_trajectory
-from benchlib import print_load  # noqa: E402  (scripts/benchlib.py)
+from bddmap.synth import SCENARIOS
+from bddmap.synth.options import add_synth_options, cached_clip
+from benchlib import add_cache_and_json, clip_cache, copy_clip, print_load  # noqa: E402  (scripts/benchlib.py)
 
 
-def main() -> int:
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=30)
     ap.add_argument("--quirks", action="store_true", help="repeated fixes and stops (real-phone quirks)")
-    args = ap.parse_args()
+    ap.add_argument("--vision", action="store_true", help="GPS + vision against GPS alone on rendered clips (see above)")
+    add_synth_options(ap, size="640x360", duration=20.0, seed=100, clips=12)
+    add_cache_and_json(ap)
+    args = ap.parse_args(argv)
     print_load("bench_trajectory")
+    if args.vision:
+        return vision(args)
     tmp = Path(tempfile.mkdtemp(prefix="bench_traj_"))
     rows, rejected = [], {}
     for scen in ("straight", "curve", "mixed"):
@@ -61,6 +99,143 @@ def main() -> int:
     print(f"position RMSE (mean) {a[:, 0].mean():.2f} m vs raw GPS {a[:, 1].mean():.2f} m; "
           f"better than raw on {int((a[:, 0] < a[:, 1]).sum())} of {len(a)}")
     print(f"yaw RMSE above 4 m/s: mean {np.nanmean(a[:, 2]):.2f} deg, max {np.nanmax(a[:, 2]):.2f} deg (target <= 2)")
+    return 0
+
+
+# --------------------------------------------------------------------------- --vision
+MODES = ("gps", "fused")
+DEFAULT_ON = 0.9  # the fusion is on by default only if better on this fraction of the held-out clips
+LOCAL_WINDOW_M = 30.0  # the local marking error: a rigid fit per this much road (a BEV sample's length)
+
+
+def rigid(src: np.ndarray, dst: np.ndarray):
+    """(R, t) of the rigid motion (no scale) that best carries points ``src`` (N, 2) onto ``dst``."""
+    ok = np.isfinite(src).all(axis=1) & np.isfinite(dst).all(axis=1)
+    a, b = src[ok], dst[ok]
+    ma, mb = a.mean(0), b.mean(0)
+    U, _, Vt = np.linalg.svd((b - mb).T @ (a - ma))
+    R = U @ np.diag([1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    return R, mb - R @ ma
+
+
+def windowed_truth(truth, true: np.ndarray, est: np.ndarray, window_m: float):
+    """The true map carried onto the estimated poses by a rigid fit per stretch of road: each
+    point (densified to 1 m) moves with the fit over the frames within ``window_m`` / 2 of track
+    of its nearest true pose (what is left is the map's error at that scale)."""
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(true, axis=0).T))])
+    fits = []
+    for k in range(len(true)):
+        w = np.abs(s - s[k]) <= window_m / 2
+        fits.append(rigid(true[w], est[w]))
+    tree = cKDTree(true)
+
+    def move(coords):
+        pts = np.asarray(coords, float)
+        dense = [pts[0]]
+        for a, b in zip(pts[:-1], pts[1:]):
+            m = max(1, int(np.ceil(np.linalg.norm(b - a))))
+            dense.extend(a + (b - a) * t for t in np.arange(1, m + 1) / m)
+        pts = np.asarray(dense)
+        _, k = tree.query(pts)
+        return np.array([fits[j][0] @ p + fits[j][1] for p, j in zip(pts, k)])
+
+    els = []
+    for e in truth.elements:
+        if isinstance(e.geometry, Polygon):
+            g = Polygon(move(np.asarray(e.geometry.exterior.coords)[:-1]))
+        else:
+            g = LineString(move(e.geometry.coords))
+        els.append(replace(e, geometry=g))
+    return replace(truth, elements=tuple(els))
+
+
+def marking_error(clip: ClipDir, truth) -> float | None:
+    """Median |offset| (m) of the pixel map's painted lines from ``truth`` (None: no paint measured)."""
+    pm = clip.load_pixelmap()
+    img = cv2.imread(str(pm.image_path))
+    src = cv2.imread(str(clip.path("pixelmap_source")), cv2.IMREAD_UNCHANGED)
+    q = marking_alignment(img, src, pm.grid, truth)
+    return None if q["median_px"] is None else round(q["median_px"] * pm.grid.resolution, 4)
+
+
+def measure_build(clip: ClipDir, rec: dict) -> dict:
+    truth_dir = Path(rec["poses"]).parent
+    P = json.loads(Path(rec["poses"]).read_text())["frames"]
+    true = np.array([[f["x"], f["y"]] for f in P])
+    poses, source = pixelmap.map_poses(clip)
+    n = min(len(true), len(poses))
+    ok = np.isfinite(poses[:n]).all(axis=1)
+    true, est = true[:n][ok], poses[:n, :2][ok]
+    truth = load_annotation(truth_dir / "map.json")
+    seconds = json.loads(clip.path("reports").joinpath("pixelmap.json").read_text()).get("seconds")
+    return {"local_m": marking_error(clip, windowed_truth(truth, true, est, LOCAL_WINDOW_M)),
+            "rigid_m": marking_error(clip, windowed_truth(truth, true, est, np.inf)),
+            "drawn_m": marking_error(clip, truth_as_drawn(truth_dir, clip)), "poses": source, "pixelmap_seconds": seconds}
+
+
+def vision_clip(rec: dict, out: Path) -> dict:
+    """The clip built with its GPS, then its pixel map again with the fused poses; both measured."""
+    res = process_clip(rec["video"], info=rec["info"], clip_dir=out / "gps" / rec["clip_id"], config=PipelineConfig(),
+                       quiet=True)
+    if res.status != "accepted":
+        return {"rejected": res.reason}
+    # both pixel maps made again by the bare stage (process_clip's also feeds the elements detector)
+    plain = copy_clip(res.clip.root, out / "plain" / rec["clip_id"])
+    pixelmap.run_stage(plain, pixelmap.PixelmapConfig(), force=True)
+    row = {"gps": measure_build(plain, rec)}
+    fused = copy_clip(res.clip.root, out / "fused" / rec["clip_id"])
+    r = pixelmap.run_stage(fused, replace(pixelmap.PixelmapConfig(), refine=True), force=True)
+    row["fused"] = measure_build(fused, rec)
+    row["fused"]["pairs_used"] = r.meta["refined_poses"]["report"].get("used")
+    return row
+
+
+def vision_summary(rows: list[dict]) -> dict:
+    ok = [r for r in rows if "rejected" not in r and r["gps"]["local_m"] and r["fused"]["local_m"]]
+    out = {"clips": len(rows), "compared": len(ok)}
+    for key in ("local_m", "rigid_m", "drawn_m"):
+        pairs = [(r["gps"][key], r["fused"][key]) for r in ok if r["gps"][key] and r["fused"][key]]
+        g, f = (np.array([p[i] for p in pairs]) for i in (0, 1))
+        out[key] = {"gps_median": round(float(np.median(g)), 4) if len(g) else None,
+                    "fused_median": round(float(np.median(f)), 4) if len(f) else None,
+                    "better": int((f < g).sum()), "of": len(pairs)}
+    b = out["local_m"]
+    out["default_on"] = bool(b["of"]) and b["better"] >= DEFAULT_ON * b["of"]
+    out["seconds"] = {m: round(float(np.median([r[m]["pixelmap_seconds"] for r in ok])), 2) if ok else None for m in MODES}
+    return out
+
+
+def vision(args) -> int:
+    head = (f"{'seed':>4} {'scenario':<12} {'local m gps':>11} {'fused':>7} {'rigid m gps':>11} {'fused':>7} "
+            f"{'drawn m gps':>11} {'fused':>7} {'pairs':>5} {'s gps':>6} {'fused':>6}")
+    print(head + "\n" + "-" * len(head))
+    rows = []
+    with clip_cache(args.cache, "bench_trajectory_") as cache:
+        for k in range(args.clips):
+            seed, scenario = args.seed + k, SCENARIOS[k % len(SCENARIOS)]
+            rec = cached_clip(cache, seed, scenario, args)
+            row = {"seed": seed, "scenario": scenario, **vision_clip(rec, Path(cache) / "builds")}
+            rows.append(row)
+            if "rejected" in row:
+                print(f"{seed:>4} {scenario:<12} rejected ({row['rejected']})", flush=True)
+                continue
+            g, f = row["gps"], row["fused"]
+            num = lambda v, w=7: f"{v:>{w}.3f}" if v is not None else f"{'-':>{w}}"  # noqa: E731
+            print(f"{seed:>4} {scenario:<12} {num(g['local_m'], 11)} {num(f['local_m'])} {num(g['rigid_m'], 11)} "
+                  f"{num(f['rigid_m'])} {num(g['drawn_m'], 11)} {num(f['drawn_m'])} {f['pairs_used']:>5} {g['pixelmap_seconds']:>6.1f} {f['pixelmap_seconds']:>6.1f}",
+                  flush=True)
+    s = vision_summary(rows)
+    lo, ri, dr = s["local_m"], s["rigid_m"], s["drawn_m"]
+    print(f"\n{s['compared']} of {s['clips']} clips compared. Local marking error (rigid fit per {LOCAL_WINDOW_M:g} m) "
+          f"median {lo['gps_median']} m (GPS) -> {lo['fused_median']} m (GPS + vision), better on {lo['better']} of "
+          f"{lo['of']}; one rigid fit for the clip {ri['gps_median']} -> {ri['fused_median']} m, better on "
+          f"{ri['better']} of {ri['of']}; as the map's poses draw the truth (the reviewer's) {dr['gps_median']} -> "
+          f"{dr['fused_median']} m, better on {dr['better']} of {dr['of']}; pixel-map stage "
+          f"{s['seconds']['gps']} -> {s['seconds']['fused']} s (median)")
+    print(f"on by default (better on >= {100 * DEFAULT_ON:g} % of the clips): {'yes' if s['default_on'] else 'no'}")
+    if args.json:
+        args.json.write_text(json.dumps({"rows": rows, "summary": s, "size": list(args.size), "duration": args.duration},
+                                        indent=1))
     return 0
 
 

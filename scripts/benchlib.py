@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -42,3 +44,19 @@ def add_cache_and_json(ap) -> None:
     """``--cache DIR`` (the generated clips, kept between runs) and ``--json OUT`` of a synthetic-clip bench."""
     ap.add_argument("--cache", type=Path, help="folder that keeps the generated clips between runs (default: a temp folder)")
     ap.add_argument("--json", type=Path, metavar="OUT", help="also write the results here")
+
+
+def copy_clip(src: Path, dst: Path):
+    """A copy of the clip folder ``src`` at ``dst`` (replaced) whose clip.json still names the original
+    video and info: a stage can then be rerun on the copy with other settings."""
+    from bddmap.core.clipdir import ClipDir
+
+    if dst.exists():
+        shutil.rmtree(dst)
+    shutil.copytree(src, dst)
+    m = json.loads((dst / "clip.json").read_text())
+    for key in ("video", "info"):
+        if m.get(key):
+            m[key] = str((src / m[key]).resolve())
+    (dst / "clip.json").write_text(json.dumps(m, indent=1))
+    return ClipDir(dst)

@@ -70,6 +70,18 @@ def test_absurd_option_values_are_usage_errors(argv, capsys):
     assert e.value.code == 2 and "Traceback" not in err and argv[-2] in err
 
 
+@pytest.mark.parametrize("argv", [["build-pixelmap", "v.mov", "--no-gps", "--refine"],
+                                  ["build-dataset", "v", "--no-gps", "--out", "d", "--refine"]])
+def test_refine_without_gps_is_a_usage_error(argv, tmp_path, capsys, monkeypatch):
+    """--refine fuses the GPS with the camera's motion: without GPS there is nothing to fuse (exit 2,
+    before any file is read or written)."""
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "--refine" in err and "needs the GPS" in err and "Traceback" not in err
+    assert not any(tmp_path.iterdir())
+
+
 def test_errors_outside_bddmap_are_one_line(tmp_path, capsys):
     """A file system error is one line naming the path (no traceback); so is a JSON nested beyond
     Python's recursion limit."""

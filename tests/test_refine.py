@@ -9,8 +9,15 @@ import cv2
 import numpy as np
 import pytest
 
-from bddmap.pixelmap.registration import RefineConfig, phase_correlate, register_pair
+from bddmap.core.clipdir import ClipDir
 from bddmap.core.schemas import validate
+from bddmap.elements.evaluate import truth_as_drawn
+from bddmap.export.inputs import load_poses
+from bddmap.core.errors import InputError
+from bddmap.nemo.bev_sources import check_poses
+from bddmap.nemo.data import load_scene
+from bddmap.pixelmap.registration import RefineConfig, phase_correlate, register_pair
+from bddmap.pixelmap.stage import map_poses
 
 #: a short clip with poor GPS (sigma 4 m, tau 10 s); the seed was checked to refine well
 REFINE_SYNTH = {"seed": 1, "duration": 10.0, "width": 640, "height": 360, "scenario": "mixed",
@@ -116,3 +123,63 @@ def test_refinement_lowers_the_one_second_relative_pose_error(refined_clip):
     print(f"RPE 1 s: {t0:.3f} m {y0:.3f} deg -> {t1:.3f} m {y1:.3f} deg")
     assert y1 < 0.6 * y0, (y0, y1)
     assert t1 < t0 - 0.015, (t0, t1)
+
+
+def test_what_lies_on_a_refined_map_uses_its_refined_poses(refined_clip):
+    """The pre-annotations, the review's frame lookup and the reviewer's truth all lie on
+    pixelmap.png, which --refine drew with the refined poses, not trajectory.json's."""
+    from annotation_tool.frames import FrameLocator
+
+    out, synth = refined_clip
+    clip = ClipDir(out)
+    poses, source = map_poses(clip)
+    rp = json.loads((out / "pixelmap.json").read_text())["refined_poses"]
+    assert source == "pixelmap_refined"
+    np.testing.assert_allclose(poses[:, 2], np.asarray(rp["yaw"], float))
+    traj = clip.load_trajectory()
+    assert np.abs(poses[:, :2] - traj.poses[:, :2]).max() > 0.05  # (else this test could not tell them apart)
+    np.testing.assert_allclose(FrameLocator.from_clip(out).poses, poses)
+    np.testing.assert_allclose(load_poses(clip), poses)  # the nuScenes and mask exports' per-frame poses
+    scene = load_scene(clip, synth.clip_id)  # NeMO's
+    assert scene.pose_source == "pixelmap_refined"
+    np.testing.assert_allclose(scene.poses, poses)
+    # predictions made on this clip (poses from the scene) pass the fusion's pose check; the
+    # trajectory's own poses, which the map was not drawn with, are further off than its tolerance here
+    check_poses(poses[::3], np.arange(0, len(poses), 3), map_poses(clip)[0], out / "p.npz", out / "pixelmap.json")
+    with pytest.raises(InputError, match="disagree"):
+        check_poses(traj.poses[::3], np.arange(0, len(poses), 3), poses, out / "p.npz", out / "pixelmap.json",
+                    tolerance=(0.05, 0.05))
+    assert json.loads((out / "reports" / "elements.json").read_text())["decode"] == "shared with the pixel-map pass"
+    assert json.loads((out / "reports" / "elements.json").read_text())["poses"] == "pixelmap_refined"
+    # the truth as a reviewer draws it on this map moves with the refined poses
+    drawn = truth_as_drawn(Path(synth.poses).parent, clip)
+    raw = (out / "pixelmap.json").read_bytes()
+    meta = json.loads(raw)
+    (out / "pixelmap.json").write_text(json.dumps({k: v for k, v in meta.items() if k != "refined_poses"}))
+    try:
+        assert map_poses(clip)[1] == "trajectory"
+        plain = truth_as_drawn(Path(synth.poses).parent, clip)
+        # refined poses that are not one per frame: one clear error naming pixelmap.json
+        bad = {**meta, "refined_poses": {**meta["refined_poses"], "yaw": meta["refined_poses"]["yaw"][:-1]}}
+        (out / "pixelmap.json").write_text(json.dumps(bad))
+        with pytest.raises(InputError, match="refined_poses") as e:
+            map_poses(clip)
+        assert e.value.path == str(out / "pixelmap.json") or Path(e.value.path) == out / "pixelmap.json"
+    finally:
+        (out / "pixelmap.json").write_bytes(raw)
+    moved = [a.geometry.hausdorff_distance(b.geometry) for a, b in zip(drawn.elements, plain.elements)]
+    assert max(moved) > 0.05, moved
+
+
+def test_build_dataset_refine_draws_its_maps_with_refined_poses(refined_clip, tmp_path):
+    """``build-dataset --refine`` fuses each clip's poses as ``build-pixelmap --refine`` does."""
+    out, synth = refined_clip
+    ds = tmp_path / "ds"
+    r = subprocess.run([sys.executable, "-m", "bddmap", "build-dataset", str(Path(synth.video).parent),
+                        str(Path(synth.info).parent), "--out", str(ds), "--workers", "1", "--refine", "--quiet"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    meta = json.loads((ds / "clips" / synth.clip_id / "pixelmap.json").read_text())
+    assert meta["produced_by"]["config"]["pixelmap"]["refine"] is True
+    single = json.loads((out / "pixelmap.json").read_text())["refined_poses"]
+    np.testing.assert_allclose(meta["refined_poses"]["yaw"], single["yaw"], atol=1e-6)

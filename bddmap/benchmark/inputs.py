@@ -132,23 +132,26 @@ def prediction_source(cfg: BenchmarkConfig, ids: list[str], out_dir: Path, devic
 def frontend_predictions(cfg: BenchmarkConfig, ids: list[str], pred_dir: Path, quiet: bool, device=None) -> dict:
     """Run the frontend checkpoint over the scenes (on ``device``, default the CPU) with
     ``bddmap.nemo.predictions.predict_scene``; files are cached in ``pred_dir`` and reused while their
-    ``frontend_sha256`` matches."""
+    ``frontend_sha256`` and ``poses_fingerprint`` (``NemoData.poses_fingerprint``) match."""
     sha = file_sha256(cfg.frontend)
-    net = data = None
+    net = None
+    data = NemoData(cfg.dataset)
     made = 0
     for cid in ids:
         out = pred_dir / f"{cid}.npz"
+        poses = data.poses_fingerprint(cid)  # (a clip rebuilt, or its map refined since, is predicted again)
         if out.is_file():
             try:
-                if read_bev_predictions(out, cid).extra.get("frontend_sha256") == sha:
+                extra = read_bev_predictions(out, cid).extra
+                if extra.get("frontend_sha256") == sha and extra.get("poses_fingerprint") == poses:
                     continue
             except InputError:
                 pass  # a stale or broken cache file is predicted again
         if net is None:
             net = load_frontend(cfg.frontend)[0].eval().to(device or "cpu")
-            data = NemoData(cfg.dataset)
         p = predict_scene(net, data, cid, quiet=quiet)
         p.extra["frontend_sha256"] = sha
+        p.extra["poses_fingerprint"] = poses
         p.extra["frontend_checkpoint"] = str(Path(cfg.frontend).resolve())
         write_predictions(out, p)
         made += 1

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import os
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from ..core.validate import fraction, positive_int
 from ..dataset.build import build_dataset
 from ..pipeline import PipelineConfig
-from .common import add_force, add_no_gps, add_quiet, add_trajectory_options, trajectory_config, usage_error
+from .common import (add_force, add_no_gps, add_quiet, add_refine, add_trajectory_options, no_gps_refine_error,
+                     trajectory_config, usage_error)
 
 HELP = "run the pipeline over many clips (process pool or Ray, resumable) with a rejection report, splits and statistics"
 
@@ -38,12 +40,18 @@ def add_arguments(p) -> None:
     p.add_argument("--resplit", action="store_true",
                    help="split every scene anew instead of keeping an existing splits.json")
     add_trajectory_options(p)
+    add_refine(p)
     add_no_gps(p)
     add_force(p)
     add_quiet(p)
 
 
 def run(args) -> int:
+    if (args.infos is None) != args.no_gps:
+        return usage_error("build-dataset", "VIDEOS_DIR INFO_DIR --out DATASET (or VIDEOS_DIR --no-gps --out DATASET)",
+                           "INFO_DIR and --no-gps exclude each other" if args.no_gps else "INFO_DIR is required (or --no-gps)")
+    if (err := no_gps_refine_error("build-dataset", "VIDEOS_DIR --no-gps --out DATASET", args)) is not None:
+        return err
     executor = None
     if args.executor == "ray":
         from ..dataset.ray_executor import RayExecutor
@@ -52,10 +60,8 @@ def run(args) -> int:
     elif args.ray_address:
         print("bddmap build-dataset: error: --ray-address needs --executor ray", file=sys.stderr)
         return 2
-    if (args.infos is None) != args.no_gps:
-        return usage_error("build-dataset", "VIDEOS_DIR INFO_DIR --out DATASET (or VIDEOS_DIR --no-gps --out DATASET)",
-                           "INFO_DIR and --no-gps exclude each other" if args.no_gps else "INFO_DIR is required (or --no-gps)")
     config = PipelineConfig(trajectory=trajectory_config(args), no_gps=args.no_gps)
+    config = replace(config, pixelmap=replace(config.pixelmap, refine=args.refine))
     res = build_dataset(args.videos, args.infos, args.out, workers=args.workers, limit=args.limit, force=args.force,
                         quiet=args.quiet, attributes=args.attributes, val_fraction=args.val_fraction, resplit=args.resplit,
                         executor=executor, config=config)

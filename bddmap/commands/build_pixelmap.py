@@ -11,8 +11,8 @@ from ..core.validate import positive_float
 from ..pipeline import PipelineConfig, process_clip
 from ..trajectory.stage import world_moved_warning
 from ..trajectory.visual import visual_summary
-from .common import (add_camera_options, add_force, add_no_gps, add_quiet, add_trajectory_options, camera_config, map_resolution,
-                     no_gps_focal_error, trajectory_config)
+from .common import (add_camera_options, add_force, add_no_gps, add_quiet, add_refine, add_trajectory_options, camera_config, map_resolution,
+                     no_gps_focal_error, no_gps_refine_error, trajectory_config)
 
 HELP = "trajectory -> calibration -> IPM ground-plane pixel map (+ source-frame raster) -> pre-annotations"
 
@@ -25,8 +25,7 @@ def add_arguments(p) -> None:
     p.add_argument("--max-range", type=positive_float, default=22.0, metavar="M", help="use the ground up to this far ahead (default 22 m)")
     add_camera_options(p)
     p.add_argument("--lanes", type=Path, metavar="FILE", help="lane lines per frame from another detector (data_spec/lanes.md)")
-    p.add_argument("--refine", action="store_true",
-                   help="refine the poses by registering frames against each other (bddmap/pixelmap/refine.py, data_spec/refine.md; off by default)")
+    add_refine(p)
     add_trajectory_options(p)
     add_no_gps(p)
     add_force(p)
@@ -35,6 +34,8 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     if (err := no_gps_focal_error("build-pixelmap", args)) is not None:
+        return err
+    if (err := no_gps_refine_error("build-pixelmap", "CLIP.mov [options]", args)) is not None:
         return err
     cfg = PipelineConfig(lanes_path=args.lanes, no_gps=args.no_gps)
     cfg = replace(cfg, pixelmap=replace(cfg.pixelmap, resolution=args.resolution, max_range=args.max_range,

@@ -75,6 +75,23 @@ def add_no_gps(p: argparse.ArgumentParser) -> None:
                         "has no place on Earth (geo_origin null: no GeoJSON export)")
 
 
+def add_refine(p: argparse.ArgumentParser) -> None:
+    """``--refine``: the GPS poses fused with the frames' ground-plane registrations (off by default)."""
+    p.add_argument("--refine", action="store_true",
+                   help="fuse the GPS trajectory with the frames' registrations on the road before the pixel map is "
+                        "built (bddmap/pixelmap/refine.py, data_spec/refine.md): the map's local distortion about a "
+                        "third lower, the pixel-map stage about 7 x slower; off by default")
+
+
+def no_gps_refine_error(command: str, synopsis: str, args) -> int | None:
+    """The usage error of ``--no-gps --refine`` (nothing to fuse: without GPS the trajectory already
+    comes from the road's registrations), else None."""
+    if args.no_gps and args.refine:
+        return usage_error(command, synopsis, "--refine fuses the GPS with the camera's motion and needs the GPS "
+                                              "(without it the trajectory already comes from the camera)")
+    return None
+
+
 def no_gps_focal_error(command: str, args) -> int | None:
     """The usage error of ``--no-gps --focal auto`` (nothing to estimate the focal length from), else None."""
     if args.no_gps and args.focal == "auto":

@@ -41,6 +41,7 @@ from ..core.products import Calibration, Trajectory
 from ..core.schemas import validate
 from ..ingest.stage import ingest
 from ..metrics.vector import chamfer_ap
+from ..pixelmap.stage import map_poses
 
 #: Trajectory report fields (data_spec/schemas/trajectory.schema.json) that do not apply to true poses.
 _TRUTH_REPORT = {
@@ -219,14 +220,15 @@ def _truth_to_estimated(true_poses: np.ndarray, est: np.ndarray):
 
 def truth_as_drawn(truth_dir: Path, clip: ClipDir) -> Annotation:
     """The true map of a synthetic clip as a reviewer would draw it on the clip's pixel map: the
-    pixel map is built with the *estimated* poses, so a marking appears where the estimated pose
-    of the frame that saw it puts it (the reviewer's truth, ``bddmap.elements.ruler``)."""
+    pixel map is built with the *estimated* poses (``pixelmap.stage.map_poses``: the refined ones
+    where ``--refine`` made it), so a marking appears where the estimated pose of the frame that
+    saw it puts it (the reviewer's truth, ``bddmap.elements.ruler``)."""
     truth_dir = Path(truth_dir)
     truth = load_annotation(truth_dir / "map.json")
     P = json.loads((truth_dir / "poses.json").read_text())
     true_poses = np.array([[f["x"], f["y"], f["yaw"]] for f in P["frames"]])
     traj = clip.load_trajectory()
-    est = traj.poses
+    est, _ = map_poses(clip, traj.poses)  # the refined poses where --refine drew the map
     n = min(len(true_poses), len(est))
     move = _truth_to_estimated(true_poses[:n], est[:n])
     els = []

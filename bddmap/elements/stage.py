@@ -42,7 +42,7 @@ from ..core.stage import ClipStage, StageResult, run_clip_stage
 from ..core.video import VideoReader, threads_per_clip
 from ..pixelmap.ipm import PixelmapConfig, ipm_footprint
 from ..pixelmap.prefetch import Prefetch
-from ..pixelmap.stage import hood_rows_for_clip
+from ..pixelmap.stage import hood_rows_for_clip, map_poses
 from .detect import EvidenceGrid, detect_frame
 from .vector import vectorize
 
@@ -383,12 +383,8 @@ def _clip_poses(clip, traj, video, cal, n: int, config: ElementsConfig):
     if clip.exists("pixelmap_meta"):
         meta = clip.load_json("pixelmap_meta")
         hood = int(meta.get("hood_rows", 0))
-        rp = meta.get("refined_poses")
-        if rp and int(rp.get("frame_count", -1)) == len(poses):
-            # the pixel map was built with refined poses (build-pixelmap --refine): use them,
-            # so the pre-annotations lie on pixelmap.png
-            poses = np.array([[np.nan if v is None else v for v in rp[k]] for k in ("x", "y", "yaw")], float).T
-            pose_source = "pixelmap_refined"
+        # refined poses when build-pixelmap --refine made the map: the pre-annotations lie on pixelmap.png
+        poses, pose_source = map_poses(clip, traj.poses, meta)
     else:
         hood = hood_rows_for_clip(video, cal, n, traj.moving, margin_frac=config.hood_margin_frac)
     return poses, pose_source, int(min(cal.height_px - 2, max(hood, 0)))

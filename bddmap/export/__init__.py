@@ -99,7 +99,7 @@ def read_inputs(clip_dir, fmt: str, opts: ExportOptions) -> ClipInputs:
         pm = clip.load_pixelmap(require_image=draws and clip.exists("pixelmap"))
     if pm is not None:
         check_same_clip(ann, name, pm)
-    poses = load_poses(clip, ann, name) if fmt in ("nuscenes", "masks") else None
+    poses = load_poses(clip, ann, name, None if pm is None else pm.meta) if fmt in ("nuscenes", "masks") else None
     return ClipInputs(clip, ann, name, pm, poses)
 
 

@@ -3,7 +3,8 @@
 * the annotation: ``annotation.json`` (a person's review) when it exists, else
   ``elements.json`` (the automatic pre-annotation); ``source`` forces one;
 * ``pixelmap.json`` (+ the size of ``pixelmap.png``): the north-up grid of the map;
-* ``trajectory.json``: the per-frame poses (x, y, yaw) in world.
+* ``trajectory.json``: the per-frame poses (x, y, yaw) in world (those the pixel map was drawn
+  with: ``pixelmap.json`` ``refined_poses`` after ``--refine``).
 
 Every problem raises ``InputError(message, path)`` naming the file and, where
 it is in the file, the JSON path (``$.world_from_pixelmap[1][1]``).
@@ -18,6 +19,7 @@ from ..core.clipdir import ClipDir
 from ..core.errors import InputError
 from ..core.products import PixelmapInfo
 from ..core.schemas import SCHEMA_DIR, validate
+from ..pixelmap.stage import map_poses
 
 SOURCES = ("auto", "annotation", "elements")
 
@@ -66,8 +68,11 @@ def check_same_clip(ann: Annotation, ann_name: str, pm: PixelmapInfo) -> None:
             )
 
 
-def load_poses(clip: ClipDir, ann: Annotation | None = None, ann_name: str = "the annotation") -> np.ndarray | None:
-    """``(N, 3)`` poses (x, y, yaw) from ``trajectory.json``, or None when there is none.
+def load_poses(clip: ClipDir, ann: Annotation | None = None, ann_name: str = "the annotation",
+               meta: dict | None = None) -> np.ndarray | None:
+    """``(N, 3)`` poses (x, y, yaw): the ones the pixel map was drawn with (``pixelmap.json``
+    ``refined_poses`` after ``--refine``, else ``trajectory.json``'s; ``pixelmap.stage.map_poses``),
+    or None when there is no ``trajectory.json``.  ``meta``: the validated ``pixelmap.json``, if read.
 
     With ``ann``, the trajectory must be of the same clip and world frame.
     """
@@ -109,4 +114,5 @@ def load_poses(clip: ClipDir, ann: Annotation | None = None, ann_name: str = "th
         raise InputError(
             f"$.frames: x, y and yaw have different lengths ({len(cols[0])}, {len(cols[1])}, {len(cols[2])})", path
         )
-    return np.stack(cols, axis=1)
+    # the reviewed annotation lies on the pixel map: the refined poses where --refine drew it
+    return map_poses(clip, np.stack(cols, axis=1), meta)[0]

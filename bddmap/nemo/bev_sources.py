@@ -31,6 +31,7 @@ from ..core.datasetdir import DatasetDir, row_clips
 from ..core.errors import InputError
 from ..core.geometry import BevGrid
 from ..core.progress import progress
+from ..pixelmap.stage import map_poses
 from .cache import cache_key, cached_npy
 from .data import NemoData
 from .frontend import IpmFrontend, frontend_digest, load_frontend
@@ -114,13 +115,16 @@ class PredictionsData(NemoData):
         return [c for c in ids if self.has_ground_truth(c)] if annotated else ids
 
     def pred_scene(self, clip_id: str) -> _PredScene:
-        """The scene's predictions file, read and checked once (poses against a clip folder's trajectory)."""
+        """The scene's predictions file, read and checked once (poses against the clip folder's: its
+        trajectory's, or the refined ones its pixel map was drawn with, ``pixelmap.stage.map_poses``)."""
         if clip_id not in self._pred:
             path = prediction_path(self.pred_dir, clip_id)
             p = read_predictions(path)
             clip = self.dataset.clip(clip_id)
-            if clip.exists("trajectory"):
-                check_poses(p.poses, p.frame_index, clip.load_trajectory().poses, path, clip.path("trajectory"))
+            if clip.exists("trajectory"):  # against the poses the clip's map (and so its annotation) was drawn with
+                poses, source = map_poses(clip)
+                check_poses(p.poses, p.frame_index, poses, path,
+                            clip.path("pixelmap_meta" if source == "pixelmap_refined" else "trajectory"))
             fi = [int(f) for f in p.frame_index]
             self._pred[clip_id] = _PredScene(path, fi, {f: k for k, f in enumerate(fi)}, np.array(p.poses),
                                              p.bev_grid, file_fingerprint(path))

@@ -81,6 +81,7 @@ from ..core.products import Calibration
 from ..core.progress import progress
 from ..core.rasterize import RasterStyle, bev_masks_batch, scene_masks, to_index
 from ..core.video import VideoReader
+from ..pixelmap.stage import map_poses
 from .bigmap import PlaneSpec
 from .cache import cache_key, cached_npy
 
@@ -190,6 +191,7 @@ class Scene:
     hood_rows: int
     annotation_path: Path | None
     _reader: object = field(default=None, repr=False)
+    pose_source: str = "trajectory"  # or "pixelmap_refined": the poses --refine drew the map with
 
     @property
     def frame_count(self) -> int:
@@ -251,7 +253,8 @@ def load_scene(root: Path | ClipDir, clip_id: str) -> Scene:
     traj = clip.load_trajectory()
     cal = clip.load_calibration()
     ann = clip.path("annotation") if clip.exists("annotation") else None
-    return Scene(clip_id, clip, manifest, video, traj.poses, traj.origin, cal, _hood_rows(clip, cal), ann)
+    poses, source = map_poses(clip, traj.poses)  # the annotation lies on the pixel map: its poses (--refine: refined)
+    return Scene(clip_id, clip, manifest, video, poses, traj.origin, cal, _hood_rows(clip, cal), ann, pose_source=source)
 
 
 # --------------------------------------------------------------------------- the dataset folder
@@ -334,7 +337,11 @@ class NemoData:
 
     def poses_fingerprint(self, clip_id: str) -> dict:
         """What the poses of :meth:`poses` come from (the ground-truth cache key)."""
-        return file_fingerprint(self.scene(clip_id).clip.path("trajectory"))
+        s = self.scene(clip_id)
+        fp = file_fingerprint(s.clip.path("trajectory"))
+        if s.pose_source == "pixelmap_refined":  # (--refine) the poses pixelmap.json carries too
+            return {"trajectory": fp, "pixelmap": file_fingerprint(s.clip.path("pixelmap_meta"))}
+        return fp
 
     def visibility(self, clip_id: str, spec: IpmSpec) -> np.ndarray:
         return self.scene(clip_id).visibility(spec)

@@ -220,15 +220,20 @@ class RefineResult:
     pairs: list = field(default_factory=list)
     report: dict = field(default_factory=dict)
 
+    def rounded_poses(self) -> np.ndarray:
+        """The poses as ``to_json`` keeps them (x, y to 0.1 mm, yaw to 1e-6 rad)."""
+        return np.c_[np.round(self.poses[:, :2], 4), np.round(self.poses[:, 2], 6)]
+
     def to_json(self) -> dict:
         """``refined_poses`` of pixelmap.json: per-frame ``x``, ``y`` (m), ``yaw`` (rad) as
         used for the map (null where the trajectory has no pose) and the ``report``."""
+        P = self.rounded_poses()
 
-        def col(v, nd):
-            return [round(float(a), nd) if np.isfinite(a) else None for a in v]
+        def col(v):
+            return [float(a) if np.isfinite(a) else None for a in v]
 
-        return {"frame_count": int(len(self.poses)), "x": col(self.poses[:, 0], 4), "y": col(self.poses[:, 1], 4),
-                "yaw": col(self.poses[:, 2], 6), "report": self.report}
+        return {"frame_count": int(len(P)), "x": col(P[:, 0]), "y": col(P[:, 1]), "yaw": col(P[:, 2]),
+                "report": self.report}
 
 
 def refine_poses(frames: Iterable[tuple[int, np.ndarray]], poses: np.ndarray, K, cam_from_ego, hood_rows: int,

@@ -29,7 +29,7 @@ How the stage is fast (``run_stage``; figures from ``scripts/bench_pixelmap.py``
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -84,6 +84,29 @@ def hood_rows_for_clip(video, calibration, frame_count: int, moving=None, margin
     if hood_v is None:
         return 0
     return int(min(H - 2, H - hood_v + int(np.ceil(margin_frac * H))))
+
+
+def map_poses(clip, poses: np.ndarray | None = None, meta: dict | None = None) -> tuple[np.ndarray, str]:
+    """The poses the clip's pixel map was drawn with, ``(N, 3)`` (x, y, yaw), and where they come
+    from: ``pixelmap.json`` ``refined_poses`` when ``--refine`` made the map
+    (``"pixelmap_refined"``; a frame without one keeps the trajectory's pose), else the
+    trajectory's, ``poses`` (default: ``trajectory.json``'s; ``"trajectory"``).  What lies on
+    ``pixelmap.png`` (the pre-annotations, the review's frame lookup, the reviewed annotation, so
+    the exports' and NeMO's per-frame poses) must use these.  ``InputError`` when ``pixelmap.json``'s
+    refined poses are not one per trajectory frame."""
+    poses = clip.load_trajectory().poses if poses is None else np.asarray(poses, float)
+    if meta is None and clip.exists("pixelmap_meta"):
+        meta = clip.load_json("pixelmap_meta")
+    rp = (meta or {}).get("refined_poses")
+    if not rp:
+        return poses, "trajectory"
+    cols = [rp.get(k) for k in ("x", "y", "yaw")]
+    if rp.get("frame_count") != len(poses) or any(not isinstance(c, list) or len(c) != len(poses) for c in cols):
+        raise InputError(f"$.refined_poses: not one pose per frame of trajectory.json ({len(poses)} frames): the "
+                         f"pixel map was built from another trajectory; build it again (--force)", clip.path("pixelmap_meta"))
+    refined = np.array([[np.nan if v is None else v for v in c] for c in cols], float).T
+    ok = np.isfinite(refined).all(axis=1)  # a frame without a refined pose keeps the trajectory's, whole
+    return np.where(ok[:, None], refined, poses), "pixelmap_refined"
 
 
 def _stage_inputs(clip, config: PixelmapConfig):
@@ -144,6 +167,9 @@ def _build(clip, manifest: dict, video, config: PixelmapConfig, quiet: bool, fra
     refined = None
     if config.refine:  # bddmap/pixelmap/refine.py; trajectory.json is left as it is
         refined = refine_clip_poses(video, n, poses, cal.K, cal.camera_from_ego, hood)
+        # drawn with exactly the poses pixelmap.json keeps (rounded as there), so what reads them back
+        # (map_poses: the elements' shared pass, the review, the exports) has the map's own poses
+        refined = replace(refined, poses=refined.rounded_poses())
         poses = refined.poses
     # frames the car stood still at add nothing but overwrite with the same view: keep them
     # (the newest frame wins, as the paper does) but never beyond the trajectory.
