@@ -80,7 +80,7 @@ def add_refine(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refine", action="store_true",
                    help="fuse the GPS trajectory with the frames' registrations on the road before the pixel map is "
                         "built (bddmap/pixelmap/refine.py, data_spec/refine.md): the map's local distortion about a "
-                        "third lower, the pixel-map stage about 7 x slower; off by default")
+                        "third lower, the pixel-map stage about 8 x slower; off by default")
 
 
 def no_gps_refine_error(command: str, synopsis: str, args) -> int | None:
