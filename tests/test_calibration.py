@@ -3,6 +3,7 @@ lanes files, rejections."""
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ from bddmap.core import geometry as G
 from bddmap.calibration.bev_solve import bev_line_angles, bev_residuals, ground_line, solve_closed_form, solve_key_frame
 from bddmap.calibration.config import CalibrationConfig
 from bddmap.calibration.hood import estimate_hood
+from bddmap.calibration.odometry import quality_warnings
 from bddmap.calibration.stage import calibrate
 from bddmap.cli import main
 from bddmap.core.errors import RejectedClip
@@ -342,3 +344,32 @@ def test_a_lane_bounded_by_one_line_and_the_curb_calibrates(synth_clip, tmp_path
     with pytest.raises(RejectedClip) as e:
         calibrate(clip.video, config=cfg, **calibration_inputs(clip.video, clip.info, tmp_path / "again"))
     assert e.value.reason == "no_key_frames"
+
+
+def test_a_curb_lane_takes_its_height_from_the_scale_check(synth_clip, tmp_path):
+    """Where the ego lane is bounded by the curb and the height from motion gives none, the lane-width
+    prior's height is no height (the width is no lane's); the scale check measured the road's speed at
+    it, so the GPS / visual speed ratio gives the height.  A prior so wrong that its height is
+    implausible (2 m lanes: about 0.73 m) is then no reason to reject the clip; without the scale check
+    it is."""
+    clip = synth_clip(seed=2, duration=12.0, width=320, height=180, scenario="straight", edge_lines=False)
+    cam = json.loads(Path(clip.camera).read_text())
+    inputs = calibration_inputs(clip.video, clip.info, tmp_path / "clip")
+    base = CalibrationConfig(lane_width=2.0, motion=replace(CalibrationConfig().motion, enabled=False))
+    cal = calibrate(clip.video, config=base, **inputs)
+    assert cal.method["height_source"] == "scale_check"
+    q = cal.quality["height"]
+    assert q["source"] == "scale_check" and q["prior_height"] < base.min_height  # the prior alone: implausible
+    # (checked: 1.48 m against 1.41 m, +4.7 %, the pitch 0.14 deg off; the prior alone 0.73 m, -48 %)
+    assert abs(cal.camera_height / cam["camera_height"] - 1) < 0.08, (cal.camera_height, cam["camera_height"])
+    assert abs(cal.camera_height - q["prior_height"] * q["gps_to_visual_speed"]) < 1e-3
+    # the same BEV width at height 1, now in metres at the new height
+    assert abs(cal.residuals["lane_width_m"] / cal.camera_height - base.lane_width / q["prior_height"]) < 0.01
+    sc = cal.quality["gps_to_visual_speed"]
+    assert sc["median"] is None and "gave the camera height" in sc["why"]
+    assert not [w for w in quality_warnings(cal.quality) if "height" in w]  # nothing to give --height for
+    doc = cal.to_json("c")
+    validate("calibration", doc)
+    with pytest.raises(RejectedClip) as e:  # no scale check: the prior's height stands, and is implausible
+        calibrate(clip.video, config=replace(base, scale_check=replace(base.scale_check, enabled=False)), **inputs)
+    assert e.value.reason == "implausible_extrinsic" and "height" in e.value.message

@@ -62,7 +62,9 @@ recorded here, the output in ``data_spec/schemas/calibration.schema.json``):
    file, where nothing is decoded, nor without a trajectory); else the BEV lane
    width at height 1 under the combined yaw/pitch (median over inliers) against the
    lane-width prior (default 3.6 m).  Lanes vary (3.0-3.7 m in the US), so the prior
-   alone is off by several percent, and every map with it.
+   alone is off by several percent, and every map with it.  Where most key frames pair a
+   painted line with the road's edge, that width is no lane's: the scale check (step 9)
+   then gives the height (``_road_edge_height``) and its range is checked after it.
 8. **Reject** (``RejectedClip``, reasons in ``data_spec/rejections.md``):
    ``no_key_frames``, ``calibration_disagreement``, ``implausible_extrinsic``.
 9. **Scale check** (:mod:`bddmap.calibration.odometry`, ``scale_check``; ``docs/calibration.md``):
@@ -416,7 +418,8 @@ def _fit(estimates, K, size, trajectory, read: _Candidates, method: dict, counts
         key_frames=tuple(final), spread=spread, residuals=residuals, method=method, candidates=counts, hood_v=read.hood_v,
         quality=quality,
     )
-    _check(yaw, pitch, cam_h, spread, cfg)
+    # a road-edge lane's prior height is no height: the scale check may give it (step 9), checked after that
+    _check(yaw, pitch, cam_h, spread, cfg, height="height" not in quality)
     return cal
 
 
@@ -448,8 +451,9 @@ def _camera_height(w1: float, K, yaw: float, pitch: float, trajectory, read: _Ca
     return cam_h, lane_width
 
 
-def _check(yaw: float, pitch: float, cam_h: float, spread: dict, cfg: CalibrationConfig) -> None:
-    """Step 8: raise ``RejectedClip`` (``calibration_disagreement``, ``implausible_extrinsic``)."""
+def _check(yaw: float, pitch: float, cam_h: float, spread: dict, cfg: CalibrationConfig, height: bool = True) -> None:
+    """Step 8: raise ``RejectedClip`` (``calibration_disagreement``, ``implausible_extrinsic``; the camera
+    height's range only with ``height``)."""
     details = {"yaw_deg": round(math.degrees(yaw), 3), "pitch_deg": round(math.degrees(pitch), 3),
                "camera_height": round(cam_h, 3) if math.isfinite(cam_h) else None, **spread}
     n_in, n_key = spread["n_inliers"], spread["n_key_frames"]
@@ -462,7 +466,7 @@ def _check(yaw: float, pitch: float, cam_h: float, spread: dict, cfg: Calibratio
     if (
         abs(math.degrees(yaw)) > cfg.max_abs_yaw_deg
         or abs(math.degrees(pitch)) > cfg.max_abs_pitch_deg
-        or not (cfg.min_height <= cam_h <= cfg.max_height)
+        or (height and not (cfg.min_height <= cam_h <= cfg.max_height))
     ):
         raise RejectedClip(
             f"implausible extrinsic: yaw {math.degrees(yaw):.1f} deg, pitch {math.degrees(pitch):.1f} deg, "
@@ -484,6 +488,8 @@ def _check_scale(cal: Calibration, sampler, read: _Candidates, trajectory, cfg: 
         h_ref, source = cfg.lane_width * cal.camera_height / float(cal.residuals["lane_width_m"]), "lane_width"
     head = {"height": round(h_ref, 4), "height_source": source}
     if not sc.enabled or sampler is None or trajectory is None or not math.isfinite(h_ref):
+        if "height" in cal.quality:  # (the road-edge lane's prior height, unchecked in step 8: no scale check to give one)
+            _check(cal.yaw, cal.pitch, cal.camera_height, cal.spread, cfg)
         why = "off" if not sc.enabled else "no GPS trajectory to compare with" if trajectory is None else "no frames decoded (lanes file)"
         return replace(cal, quality={**cal.quality,
                                      "gps_to_visual_speed": {**head, "pairs": 0, "median": None, "agrees": None, "why": why}})
@@ -493,9 +499,11 @@ def _check_scale(cal: Calibration, sampler, read: _Candidates, trajectory, cfg: 
                            have=read.frames, config=sc, quiet=quiet)
     rec = {**head, **rec}
     if source == "lane_width" and road_edge_lane(cal.key_frames):  # the lag holds (the ratio divides out)
+        measured = rec
         rec = {**head, "pairs": rec["pairs"], "median": None, "agrees": None,
                "why": "the ego lane is bounded by a road edge: its width is no lane's (give --height to check)",
                "frames_decoded": rec["frames_decoded"], "seconds": rec["seconds"]}
+        cal = _road_edge_height(cal, measured, h_ref, rec, cfg)
     lag["applied_s"] = float(trajectory.report.get("gps_lag_s", 0.0))  # the --gps-lag the trajectory was built with
     cal = replace(cal, quality={**cal.quality, "gps_to_visual_speed": rec, "gps_lag": lag})
     if cfg.strict and rec["agrees"] is False:
@@ -505,6 +513,28 @@ def _check_scale(cal: Calibration, sampler, read: _Candidates, trajectory, cfg: 
             f"or GPS wrong (at most {100 * sc.max_ratio_error:g} % allowed)",
             reason="scale_disagreement", stage=STAGE, details=rec,
         )
+    return cal
+
+
+def _road_edge_height(cal: Calibration, measured: dict, h_ref: float, rec: dict, cfg: CalibrationConfig) -> Calibration:
+    """Where the ego lane is bounded by a road edge and the height from motion was not clear, the height
+    ``h_ref`` is the lane-width prior's on a width that is no lane's; the scale check measured the road's
+    speed at it, so the GPS / visual ratio r gives the height ``r h_ref`` (the visual speed grows with
+    the height).  Without a verdict the prior's height stays, with its warning.  Then the height's
+    plausibility (step 8, deferred for this case)."""
+    q = cal.quality.get("height")
+    if q is not None and measured.get("median") is not None:
+        r = float(measured["median"])
+        h = h_ref * r
+        res = {**cal.residuals, "lane_width_m": round(float(cal.residuals["lane_width_m"]) * r, 4)}
+        cal = replace(cal, camera_height=h, residuals=res, method={**cal.method, "height_source": "scale_check"},
+                      quality={**cal.quality, "height": {"source": "scale_check", "road_edge": True,
+                                                         "gps_to_visual_speed": round(r, 4), "iqr": measured.get("iqr"),
+                                                         "pairs": measured.get("pairs"), "prior_height": round(h_ref, 4)}})
+        rec["why"] = ("the ego lane is bounded by a road edge: its width is no lane's, so the ratio gave the camera "
+                      "height (quality.height)")
+    if q is not None:
+        _check(cal.yaw, cal.pitch, cal.camera_height, cal.spread, cfg)
     return cal
 
 
