@@ -11,7 +11,8 @@ as the pixel-map stage does; both the best of ``--repeat`` runs, in the same pro
 imports warmed up): ``ratio`` all of it, ``w/o`` without the scale check.
 
 The camera height comes from motion where the clip allows it (``src`` m), else
-from the 3.6 m lane-width prior (``src`` w).  The synthetic lane widths are drawn
+(a lane bounded by a road edge) from the scale check (``src`` s), else from the 3.6 m
+lane-width prior (``src`` l).  The synthetic lane widths are drawn
 in 3.0-3.7 m, so the height error is shown three times: of the stage's height
 (``err%``), of the lane-width prior's height as is (``prior%``), and of it as it
 would be for a true lane width of 3.6 m (``@3.6``: the prior's estimate scaled by

@@ -373,3 +373,30 @@ def test_a_curb_lane_takes_its_height_from_the_scale_check(synth_clip, tmp_path)
     with pytest.raises(RejectedClip) as e:  # no scale check: the prior's height stands, and is implausible
         calibrate(clip.video, config=replace(base, scale_check=replace(base.scale_check, enabled=False)), **inputs)
     assert e.value.reason == "implausible_extrinsic" and "height" in e.value.message
+
+
+def test_a_curb_lane_keeps_the_prior_height_when_the_ratio_is_doubtful(synth_clip, tmp_path):
+    """The scale check's ratio gives a road-edge lane's height only when it is consistent over the pairs
+    and the width it implies is a lane's or two; else the prior's height stays with its warning, and
+    its range is then checked (here 0.73 m: implausible)."""
+    from types import SimpleNamespace
+
+    from bddmap.calibration.stage import ROAD_EDGE_MAX_RATIO_SPREAD, _road_edge_height
+
+    clip = synth_clip(seed=2, duration=12.0, width=320, height=180, scenario="straight", edge_lines=False)
+    inputs = calibration_inputs(clip.video, clip.info, tmp_path / "clip")
+    cfg = CalibrationConfig(lane_width=2.0, motion=replace(CalibrationConfig().motion, enabled=False))
+    cal = calibrate(clip.video, config=cfg, **inputs)
+    q = cal.quality["height"]
+    r, h0 = q["gps_to_visual_speed"], q["prior_height"]
+    before = replace(cal, camera_height=h0, method={**cal.method, "height_source": "lane_width"},
+                     residuals={**cal.residuals, "lane_width_m": cal.residuals["lane_width_m"] / r},
+                     quality={**cal.quality, "height": {"source": "lane_width", "road_edge": True, "warning": "w"}})
+    no_frames = SimpleNamespace(frames=[], hood_v=None)
+    ok = _road_edge_height(before, {"median": r, "iqr": 0.05, "pairs": 20}, h0, {}, no_frames, inputs["trajectory"], cfg)
+    assert ok.method["height_source"] == "scale_check" and abs(ok.camera_height - h0 * r) < 1e-9
+    for doubtful in ({"median": r, "iqr": 2 * ROAD_EDGE_MAX_RATIO_SPREAD * r, "pairs": 20},  # inconsistent
+                     {"median": 12.0 / before.residuals["lane_width_m"], "iqr": 0.05, "pairs": 20}):  # a 12 m "lane"
+        with pytest.raises(RejectedClip) as e:
+            _road_edge_height(before, doubtful, h0, {}, no_frames, inputs["trajectory"], cfg)
+        assert e.value.reason == "implausible_extrinsic" and f"height {h0:.2f} m" in e.value.message

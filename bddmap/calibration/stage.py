@@ -503,7 +503,7 @@ def _check_scale(cal: Calibration, sampler, read: _Candidates, trajectory, cfg: 
         rec = {**head, "pairs": rec["pairs"], "median": None, "agrees": None,
                "why": "the ego lane is bounded by a road edge: its width is no lane's (give --height to check)",
                "frames_decoded": rec["frames_decoded"], "seconds": rec["seconds"]}
-        cal = _road_edge_height(cal, measured, h_ref, rec, cfg)
+        cal = _road_edge_height(cal, measured, h_ref, rec, read, trajectory, cfg)
     lag["applied_s"] = float(trajectory.report.get("gps_lag_s", 0.0))  # the --gps-lag the trajectory was built with
     cal = replace(cal, quality={**cal.quality, "gps_to_visual_speed": rec, "gps_lag": lag})
     if cfg.strict and rec["agrees"] is False:
@@ -516,23 +516,45 @@ def _check_scale(cal: Calibration, sampler, read: _Candidates, trajectory, cfg: 
     return cal
 
 
-def _road_edge_height(cal: Calibration, measured: dict, h_ref: float, rec: dict, cfg: CalibrationConfig) -> Calibration:
+#: the scale check gives a road-edge lane's height only when its ratio is this consistent (IQR / median) ...
+ROAD_EDGE_MAX_RATIO_SPREAD = 0.15
+#: ... and the line-to-edge width it then implies is that of one or two lanes (m)
+ROAD_EDGE_WIDTH_M = (2.0, 8.0)
+
+
+def _road_edge_height(cal: Calibration, measured: dict, h_ref: float, rec: dict, read: _Candidates, trajectory,
+                      cfg: CalibrationConfig) -> Calibration:
     """Where the ego lane is bounded by a road edge and the height from motion was not clear, the height
     ``h_ref`` is the lane-width prior's on a width that is no lane's; the scale check measured the road's
     speed at it, so the GPS / visual ratio r gives the height ``r h_ref`` (the visual speed grows with
-    the height).  Without a verdict the prior's height stays, with its warning.  Then the height's
-    plausibility (step 8, deferred for this case)."""
+    the height), when r is consistent over the pairs and the width it implies is that of a lane or two.
+    The height from motion, whose search spans only +-35 % about the height it starts from, is tried
+    again from there (it is the finer measure).  Without either the prior's height stays, with its
+    warning.  Then the height's plausibility (step 8, deferred for this case)."""
     q = cal.quality.get("height")
-    if q is not None and measured.get("median") is not None:
-        r = float(measured["median"])
-        h = h_ref * r
-        res = {**cal.residuals, "lane_width_m": round(float(cal.residuals["lane_width_m"]) * r, 4)}
-        cal = replace(cal, camera_height=h, residuals=res, method={**cal.method, "height_source": "scale_check"},
-                      quality={**cal.quality, "height": {"source": "scale_check", "road_edge": True,
-                                                         "gps_to_visual_speed": round(r, 4), "iqr": measured.get("iqr"),
-                                                         "pairs": measured.get("pairs"), "prior_height": round(h_ref, 4)}})
-        rec["why"] = ("the ego lane is bounded by a road edge: its width is no lane's, so the ratio gave the camera "
-                      "height (quality.height)")
+    r = measured.get("median")
+    iqr = measured.get("iqr")
+    if q is not None and r is not None and iqr is not None and iqr <= ROAD_EDGE_MAX_RATIO_SPREAD * r:
+        h = h_ref * float(r)
+        w = float(cal.residuals["lane_width_m"]) * float(r)
+        if ROAD_EDGE_WIDTH_M[0] <= w <= ROAD_EDGE_WIDTH_M[1]:
+            source, method = "scale_check", dict(cal.method)
+            if cfg.motion.enabled and read.frames:
+                tm = time.perf_counter()
+                mh = height_from_motion(read.frames, cal.K, cal.yaw, cal.pitch, trajectory, h, read.hood_v, cfg.motion)
+                method["motion_height"] = {**mh.to_json(), "seconds": round(time.perf_counter() - tm, 4),
+                                           "started_from": "scale_check"}
+                if mh.ok:
+                    h, w, source = float(mh.height), float(cal.residuals["lane_width_m"]) * float(mh.height) / h_ref, "motion"
+            res = {**cal.residuals, "lane_width_m": round(w, 4)}
+            height = {"source": "scale_check", "road_edge": True, "gps_to_visual_speed": round(float(r), 4), "iqr": iqr,
+                      "pairs": measured.get("pairs"), "prior_height": round(h_ref, 4)}
+            if source == "motion":
+                height = {**height, "source": "motion", "scale_check_height": round(h_ref * float(r), 4)}
+            cal = replace(cal, camera_height=h, residuals=res, method={**method, "height_source": source},
+                          quality={**cal.quality, "height": height})
+            rec["why"] = ("the ego lane is bounded by a road edge: its width is no lane's, and the GPS / visual "
+                          "speed ratio gave the camera height (quality.height)")
     if q is not None:
         _check(cal.yaw, cal.pitch, cal.camera_height, cal.spread, cfg)
     return cal
