@@ -400,3 +400,15 @@ def test_a_curb_lane_keeps_the_prior_height_when_the_ratio_is_doubtful(synth_cli
         with pytest.raises(RejectedClip) as e:
             _road_edge_height(before, doubtful, h0, {}, no_frames, inputs["trajectory"], cfg)
         assert e.value.reason == "implausible_extrinsic" and f"height {h0:.2f} m" in e.value.message
+
+
+def test_focal_auto_on_a_curb_lane_says_why_it_keeps_the_default(synth_clip, tmp_path):
+    """On a lane bounded by the curb the scale check's ratio is no focal-length measure (the width is no
+    lane's): --focal auto keeps the default, and its round says why."""
+    clip = synth_clip(seed=2, duration=12.0, width=320, height=180, scenario="straight", edge_lines=False)
+    cal = calibrate(clip.video, config=CalibrationConfig(focal_auto=True),
+                    **calibration_inputs(clip.video, clip.info, tmp_path / "clip"))
+    fa = cal.method["focal_auto"]
+    assert not fa["estimated"] and cal.method["focal_source"] == "default_700_at_1280"
+    assert fa["rounds"][0]["ratio"] is None and "road edge" in fa["rounds"][0]["why"]
+    validate("calibration", cal.to_json("c"))

@@ -221,8 +221,10 @@ def _focal_rounds(args, rest, probe_cfg: CalibrationConfig, W: int, rec: dict) -
         except RejectedClip as r:  # (the probe has no height from motion: its prior height may be implausible)
             rec["rounds"].append({"focal_px": round(f, 2), "ratio": None, "why": r.reason})
             break
-        r = (cal.quality.get("gps_to_visual_speed") or {}).get("median")
-        rec["rounds"].append({"focal_px": round(f, 2), "ratio": r})
+        sc = cal.quality.get("gps_to_visual_speed") or {}
+        r = sc.get("median")
+        rec["rounds"].append({"focal_px": round(f, 2), "ratio": r} if r is not None else
+                             {"focal_px": round(f, 2), "ratio": None, "why": sc.get("why") or "no scale check verdict"})
         if r is None:
             break
         good = f_next = float(np.clip(f * r, lo, hi))
