@@ -43,7 +43,7 @@ from bddmap.pixelmap.ipm import PixelmapConfig
 from bddmap.pixelmap.stage import run_stage
 from bddmap.pixelmap.quality import marking_alignment
 from bddmap.synth.options import add_synth_options, synth_argv
-from benchlib import copy_clip, print_load  # noqa: E402  (scripts/benchlib.py)
+from benchlib import copy_clip, print_load, rigid_fit  # noqa: E402  (scripts/benchlib.py)
 
 SETTINGS = {"default": [], "poor": ["--gps-sigma", "4", "--gps-tau", "10"]}
 
@@ -60,17 +60,6 @@ def rpe(est: np.ndarray, true: np.ndarray, lag: int) -> tuple[float, float]:
     dy = (dy + np.pi) % (2 * np.pi) - np.pi
     ok = np.isfinite(dp).all(axis=1) & np.isfinite(dy)
     return float(np.sqrt(np.mean(np.sum(dp[ok] ** 2, axis=1)))), float(np.degrees(np.sqrt(np.mean(dy[ok] ** 2))))
-
-
-def umeyama_2d(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rigid (R 2x2, t 2) minimising |dst - (R src + t)|^2 over rows (N, 2); no scale."""
-    ok = np.isfinite(src).all(axis=1) & np.isfinite(dst).all(axis=1)
-    s, d = src[ok], dst[ok]
-    ms, md = s.mean(axis=0), d.mean(axis=0)
-    U, _, Vt = np.linalg.svd((d - md).T @ (s - ms))
-    D = np.diag([1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
-    return R, md - R @ ms
 
 
 def carry_annotation(ann: Annotation, R: np.ndarray, t: np.ndarray) -> Annotation:
@@ -117,7 +106,7 @@ def bench_clip(root: Path, cid: str, true_calibration: bool = False) -> dict:
     truth = load_annotation(root / "truth" / cid / "map.json")
     out = {"clip": cid, "report": rp["report"]}
     for name, est, clip in (("gps", est0, base), ("refine", est1, ref)):
-        R, t = umeyama_2d(true[:, :2], est[:, :2])
+        R, t = rigid_fit(true[:, :2], est[:, :2])
         q = map_quality(clip, carry_annotation(truth, R, t))
         q_abs = map_quality(clip, truth)
         out[name] = {"rpe1": rpe(est, true, 30), "rpe3": rpe(est, true, 90), "align": q, "align_abs": q_abs,

@@ -42,14 +42,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 from shapely.geometry import LineString, Polygon
 
 from bddmap import synth
 from bddmap.core.annotation import load_annotation
 from bddmap.core.clipdir import ClipDir
 from bddmap.core.errors import RejectedClip
-from bddmap.elements.evaluate import truth_as_drawn
+from bddmap.elements.evaluate import nearest_frame_mover, truth_as_drawn
 from bddmap.pipeline import PipelineConfig, process_clip
 from bddmap.pixelmap import stage as pixelmap
 from bddmap.pixelmap.quality import marking_alignment
@@ -58,7 +57,7 @@ from bddmap.ingest.info import read_info
 from bddmap.trajectory.stage import compute_trajectory
 from bddmap.synth import SCENARIOS
 from bddmap.synth.options import add_synth_options, cached_clip
-from benchlib import add_cache_and_json, clip_cache, copy_clip, print_load  # noqa: E402  (scripts/benchlib.py)
+from benchlib import add_cache_and_json, clip_cache, copy_clip, print_load, rigid_fit  # noqa: E402  (scripts/benchlib.py)
 
 
 def main(argv=None) -> int:
@@ -108,37 +107,20 @@ DEFAULT_ON = 0.9  # the fusion is on by default only if better on this fraction 
 LOCAL_WINDOW_M = 30.0  # the local marking error: a rigid fit per this much road (a BEV sample's length)
 
 
-def rigid(src: np.ndarray, dst: np.ndarray):
-    """(R, t) of the rigid motion (no scale) that best carries points ``src`` (N, 2) onto ``dst``."""
-    ok = np.isfinite(src).all(axis=1) & np.isfinite(dst).all(axis=1)
-    a, b = src[ok], dst[ok]
-    ma, mb = a.mean(0), b.mean(0)
-    U, _, Vt = np.linalg.svd((b - mb).T @ (a - ma))
-    R = U @ np.diag([1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-    return R, mb - R @ ma
-
-
 def windowed_truth(truth, true: np.ndarray, est: np.ndarray, window_m: float):
     """The true map carried onto the estimated poses by a rigid fit per stretch of road: each
     point (densified to 1 m) moves with the fit over the frames within ``window_m`` / 2 of track
-    of its nearest true pose (what is left is the map's error at that scale)."""
+    of its nearest true pose (what is left is the map's error at that scale; an infinite window:
+    one fit for the clip)."""
     s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(true, axis=0).T))])
-    fits = []
-    for k in range(len(true)):
-        w = np.abs(s - s[k]) <= window_m / 2
-        fits.append(rigid(true[w], est[w]))
-    tree = cKDTree(true)
-
-    def move(coords):
-        pts = np.asarray(coords, float)
-        dense = [pts[0]]
-        for a, b in zip(pts[:-1], pts[1:]):
-            m = max(1, int(np.ceil(np.linalg.norm(b - a))))
-            dense.extend(a + (b - a) * t for t in np.arange(1, m + 1) / m)
-        pts = np.asarray(dense)
-        _, k = tree.query(pts)
-        return np.array([fits[j][0] @ p + fits[j][1] for p, j in zip(pts, k)])
-
+    M = np.tile(np.eye(3), (len(true), 1, 1))
+    if np.isfinite(window_m):
+        for k in range(len(true)):
+            w = np.abs(s - s[k]) <= window_m / 2
+            M[k, :2, :2], M[k, :2, 2] = rigid_fit(true[w], est[w])
+    else:
+        M[:, :2, :2], M[:, :2, 2] = rigid_fit(true, est)
+    move = nearest_frame_mover(true, M)
     els = []
     for e in truth.elements:
         if isinstance(e.geometry, Polygon):
@@ -147,15 +129,6 @@ def windowed_truth(truth, true: np.ndarray, est: np.ndarray, window_m: float):
             g = LineString(move(e.geometry.coords))
         els.append(replace(e, geometry=g))
     return replace(truth, elements=tuple(els))
-
-
-def marking_error(clip: ClipDir, truth) -> float | None:
-    """Median |offset| (m) of the pixel map's painted lines from ``truth`` (None: no paint measured)."""
-    pm = clip.load_pixelmap()
-    img = cv2.imread(str(pm.image_path))
-    src = cv2.imread(str(clip.path("pixelmap_source")), cv2.IMREAD_UNCHANGED)
-    q = marking_alignment(img, src, pm.grid, truth)
-    return None if q["median_px"] is None else round(q["median_px"] * pm.grid.resolution, 4)
 
 
 def measure_build(clip: ClipDir, rec: dict) -> dict:
@@ -168,9 +141,18 @@ def measure_build(clip: ClipDir, rec: dict) -> dict:
     true, est = true[:n][ok], poses[:n, :2][ok]
     truth = load_annotation(truth_dir / "map.json")
     seconds = json.loads(clip.path("reports").joinpath("pixelmap.json").read_text()).get("seconds")
-    return {"local_m": marking_error(clip, windowed_truth(truth, true, est, LOCAL_WINDOW_M)),
-            "rigid_m": marking_error(clip, windowed_truth(truth, true, est, np.inf)),
-            "drawn_m": marking_error(clip, truth_as_drawn(truth_dir, clip)), "poses": source, "pixelmap_seconds": seconds}
+    pm = clip.load_pixelmap()
+    img = cv2.imread(str(pm.image_path))
+    src = cv2.imread(str(clip.path("pixelmap_source")), cv2.IMREAD_UNCHANGED)
+
+    def error(t) -> float | None:
+        """Median |offset| (m) of the map's painted lines from the truth ``t`` (None: no paint measured)."""
+        q = marking_alignment(img, src, pm.grid, t)
+        return None if q["median_px"] is None else round(q["median_px"] * pm.grid.resolution, 4)
+
+    return {"local_m": error(windowed_truth(truth, true, est, LOCAL_WINDOW_M)),
+            "rigid_m": error(windowed_truth(truth, true, est, np.inf)),
+            "drawn_m": error(truth_as_drawn(truth_dir, clip)), "poses": source, "pixelmap_seconds": seconds}
 
 
 def vision_clip(rec: dict, out: Path) -> dict:

@@ -46,6 +46,18 @@ def add_cache_and_json(ap) -> None:
     ap.add_argument("--json", type=Path, metavar="OUT", help="also write the results here")
 
 
+def rigid_fit(src, dst):
+    """Rigid (R 2x2, t 2) minimising |dst - (R src + t)|^2 over the rows (N, 2) finite in both; no scale."""
+    import numpy as np
+
+    ok = np.isfinite(src).all(axis=1) & np.isfinite(dst).all(axis=1)
+    s, d = src[ok], dst[ok]
+    ms, md = s.mean(axis=0), d.mean(axis=0)
+    U, _, Vt = np.linalg.svd((d - md).T @ (s - ms))
+    R = U @ np.diag([1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    return R, md - R @ ms
+
+
 def copy_clip(src: Path, dst: Path):
     """A copy of the clip folder ``src`` at ``dst`` (replaced) whose clip.json still names the original
     video and info: a stage can then be rerun on the copy with other settings."""

@@ -223,9 +223,9 @@ def _focal_rounds(args, rest, probe_cfg: CalibrationConfig, W: int, rec: dict) -
             break
         sc = cal.quality.get("gps_to_visual_speed") or {}
         r = sc.get("median")
-        rec["rounds"].append({"focal_px": round(f, 2), "ratio": r} if r is not None else
-                             {"focal_px": round(f, 2), "ratio": None, "why": sc.get("why") or "no scale check verdict"})
+        rec["rounds"].append({"focal_px": round(f, 2), "ratio": r})
         if r is None:
+            rec["rounds"][-1]["why"] = sc.get("why") or "no scale check verdict"
             break
         good = f_next = float(np.clip(f * r, lo, hi))
         if abs(r - 1.0) < 0.01 or f_next == f:

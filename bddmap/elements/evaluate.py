@@ -199,11 +199,17 @@ def evaluate_clip(clip: ClipDir, truth_map, area=None, thresholds=(0.5, 1.0, 1.5
 # --------------------------------------------------------------------------- truth drawn on the estimated map
 def _truth_to_estimated(true_poses: np.ndarray, est: np.ndarray):
     """A function moving true world points to where the estimated poses draw them: each
-    point (densified to <= 1 m, so the warp follows the pose error along long elements)
-    goes into the ego frame of the nearest true pose and back out with that frame's
-    estimated pose."""
-    tree = cKDTree(true_poses[:, :2])
+    point goes into the ego frame of the nearest true pose and back out with that frame's
+    estimated pose (:func:`nearest_frame_mover`)."""
     M = world_from_ego(est) @ inverse(world_from_ego(true_poses))  # (n, 3, 3): est_world_from_true_world per frame
+    return nearest_frame_mover(true_poses[:, :2], M)
+
+
+def nearest_frame_mover(true_xy: np.ndarray, M: np.ndarray):
+    """A function moving true world points (a polyline's coordinates) by the 3x3 transform ``M[k]``
+    of the true position ``true_xy[k]`` nearest each; the points are densified to <= 1 m first,
+    so the warp follows the pose error along long elements."""
+    tree = cKDTree(true_xy)
 
     def move(coords):
         pts = np.asarray(coords, float)
@@ -253,4 +259,4 @@ def truth_on_estimated_map(truth_dir: Path, clip_dir: Path) -> int | None:
     return len(ann.elements)
 
 __all__ = ["truth_trajectory", "truth_calibration", "truth_clip_folder", "seen_area", "truth_in_area", "evaluate_clip",
-           "truth_as_drawn", "truth_on_estimated_map"]
+           "nearest_frame_mover", "truth_as_drawn", "truth_on_estimated_map"]
