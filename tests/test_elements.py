@@ -259,8 +259,9 @@ def test_simplification_keeps_every_line_within_its_tolerance(truth_clip, tmp_pa
     m = json.loads(copy.path("clip").read_text())  # the copy finds the video and info where they are
     m["video"], m["info"] = str((clip.root / m["video"]).resolve()), str((clip.root / m["info"]).resolve())
     copy.path("clip").write_text(json.dumps(m))
-    dense = elements.run_stage(copy, ElementsConfig(simplify_tolerance=0.0), force=True).annotation
-    light = elements.run_stage(copy, ElementsConfig(), force=True).annotation
+    # (ends not moved onto the map's edge afterwards, which follows each line's own end tangent)
+    dense = elements.run_stage(copy, ElementsConfig(simplify_tolerance=0.0, extend_to_map=False), force=True).annotation
+    light = elements.run_stage(copy, ElementsConfig(extend_to_map=False), force=True).annotation
     by_id = {e.id: e for e in dense.elements}
     for e in light.elements:
         d = by_id[e.id].geometry
@@ -637,3 +638,67 @@ def test_vectorize_puts_the_boundary_at_the_curb_beyond_a_light_paved_shoulder()
     assert len(ys) == 2 and abs(ys[0] + 13.0) < 0.2 and abs(ys[1] + 3.0) < 0.2, ys  # on the curbs
     ys_off, _ = boundary_ys(ElementsConfig(paved_shoulder_max=0.0))
     assert len(ys_off) == 2 and abs(ys_off[0] + 11.0) < 0.5 and abs(ys_off[1] + 5.0) < 0.5, ys_off  # at the lines
+
+
+def test_a_crossing_whose_stripes_smear_together_is_found_at_a_stricter_cut():
+    """Six 0.5 m stripes 3 m long, 0.5 m apart, painted in 90 % of the frames; the frames' pose
+    errors smear paint into the gaps at one end (45 % of the frames): cut at a third of the frames
+    the stripes are one comb and no crossing, cut at 60 % they are six stripes and a crossing,
+    whose comb piece is then no divider piece."""
+    from bddmap.core.geometry import PixelmapGrid
+    from bddmap.elements.crossings import crossings_at_ratios
+    from bddmap.elements.pieces import paint_pieces
+
+    g = PixelmapGrid(x0=-5.0, y0=5.0, resolution=0.1, width=100, height=100)
+    X, Y = np.meshgrid(g.x0 + g.resolution * np.arange(g.width), g.y0 - g.resolution * np.arange(g.height))
+    ratio = np.zeros(X.shape)
+    stripes = ((X + 3.0) % 1.0 < 0.5) & (X >= -3.0) & (X < 2.5) & (np.abs(Y) <= 1.5)
+    ratio[(X >= -3.0) & (X < 2.5) & (Y > 1.0) & (Y <= 1.5)] = 0.45  # the smear, across the gaps at one end
+    ratio[stripes] = 0.9
+
+    def pieces_at(r):
+        return [p for p in paint_pieces(ratio >= r, g, 4)[1] if p["length"] >= 0.5]
+
+    cfg = ElementsConfig()
+    base = pieces_at(cfg.paint_ratio)
+    assert len(base) == 1  # one comb
+    polys, used = crossings_at_ratios(base, pieces_at, ElementsConfig(crossing_paint_ratios=()))
+    assert polys == [] and used == set()
+    polys, used = crossings_at_ratios(base, pieces_at, cfg)
+    assert len(polys) == 1 and used == {0}
+    minx, miny, maxx, maxy = polys[0].bounds
+    assert np.allclose([minx, maxx, miny, maxy], [-3.0, 2.5, -1.5, 1.5], atol=0.25), polys[0].bounds
+    with pytest.raises(BddmapError, match="crossing_paint_ratios"):
+        ElementsConfig(crossing_paint_ratios=(0.2,)).check()
+    assert ElementsConfig.from_json({**cfg.to_json(), "crossing_paint_ratios": [0.6, 0.7]}) == cfg
+
+
+def test_line_ends_meet_the_edge_of_what_the_map_shows(truth_clip):
+    """The straight clip's lines run through the whole map: their ends lie where the pixel map
+    stops showing the ground (its written pixels, 1 m in); a copy 2 m short of that is carried on
+    to it, one 2 m beyond it is cut back to it."""
+    from dataclasses import replace
+
+    from shapely.ops import substring
+
+    from bddmap.elements.polyline import end_tangent, sample_mask
+    from bddmap.pixelmap.stage import shown_mask
+
+    _, clip, _ = truth_clip
+    grid = clip.load_pixelmap(require_image=False).grid
+    shown = shown_mask(clip, grid)
+    ann = load_annotation(clip.path("elements"))
+    lines = [e for e in ann.elements if e.cls in ("divider", "boundary")]
+    assert lines
+    e = max(lines, key=lambda e: e.geometry.length)
+    xy = np.asarray(e.geometry.coords)
+    assert sample_mask(shown, grid, xy[[0, -1]]).all()  # both ends shown ...
+    t = end_tangent(xy, True, reach=3.0)
+    assert not sample_mask(shown, grid, xy[-1:] + 0.5 * t).any()  # ... and 0.5 m beyond the last, nothing is
+    short = replace(e, geometry=substring(e.geometry, 0.0, e.geometry.length - 2.0))
+    beyond = replace(e, geometry=LineString(np.vstack([xy, xy[-1] + 2.0 * t])))
+    out, n = elements.extend_to_map((short, beyond), clip, ElementsConfig())
+    assert n == 2
+    for o in out:
+        assert np.linalg.norm(np.asarray(o.geometry.coords)[-1] - xy[-1]) < 0.3
+    assert elements.extend_to_map((e,), clip, ElementsConfig())[1] == 0  # already there: unchanged

@@ -100,3 +100,31 @@ def test_a_reviewer_redraws_what_would_take_longer_to_edit():
     zigzag = LineString([(x, 0.5 * (-1) ** k) for k, x in enumerate(range(0, 61, 5))])  # 13 vertices 0.5 m off
     cost = edit_cost([zigzag], truth)
     assert cost == {"moved": 0, "added": 0, "deleted": 1, "drawn": 2, "cost": 3, "scratch": 2}
+
+
+def test_the_truth_moves_with_the_frame_that_wrote_its_pixel():
+    """Two frames 10 m apart whose pose errors differ (the second 1 m off east): a point beside
+    the first frame but drawn on the map by the second moves with the second; where no frame
+    wrote the pixel it keeps the nearest frame's move."""
+    import numpy as np
+
+    from bddmap.core.geometry import PixelmapGrid
+    from bddmap.elements.evaluate import nearest_frame_mover, writer_frame_mover
+    from bddmap.pixelmap.mosaic import SOURCE_NONE
+
+    true_xy = np.array([[0.0, 0.0], [10.0, 0.0]])
+    M = np.stack([np.eye(3), np.eye(3)])
+    M[1, 0, 2] = 1.0  # frame 1's estimated pose: 1 m east of its true one
+    g = PixelmapGrid(x0=-5.0, y0=5.0, resolution=0.1, width=200, height=100)
+    source = np.full((g.height, g.width), 1, np.uint16)  # frame 1 drew everything ...
+    source[:, :30] = SOURCE_NONE  # ... but the westmost 3 m (x < -2), which no frame wrote
+    line = [(1.0, 0.5), (2.0, 0.5)]
+    assert np.allclose(nearest_frame_mover(true_xy, M)(line), [(1.0, 0.5), (2.0, 0.5)])
+    assert np.allclose(writer_frame_mover(true_xy, M, source, g)(line), [(2.0, 0.5), (3.0, 0.5)])
+    assert np.allclose(writer_frame_mover(true_xy, M, source, g)([(-4.0, 0.5)]), [(-4.0, 0.5)])
+    # a point on frame 1's pixels moves with it even where that move lands beyond them; one beside
+    # them, on unwritten ground, keeps the nearest frame's move
+    source[:, :] = SOURCE_NONE
+    source[:, 50:60] = 1  # only x in [0, 1) written by frame 1
+    assert np.allclose(writer_frame_mover(true_xy, M, source, g)([(0.5, 0.5)]), [(1.5, 0.5)])
+    assert np.allclose(writer_frame_mover(true_xy, M, source, g)([(-0.5, 0.5)]), [(-0.5, 0.5)])

@@ -8,6 +8,7 @@ import warnings
 
 import cv2
 import numpy as np
+import shapely
 from shapely.geometry import Polygon
 
 from .pieces import DisjointSets
@@ -111,9 +112,49 @@ def find_crossings(pieces: list[dict], cfg, d: dict | None = None, g=None) -> tu
     """Groups of parallel wide stripes -> crossing rectangles; returns (polygons, piece indices used).
     With the evidence rasters ``d`` on grid ``g`` each rectangle's sides are refined
     (:func:`refine_crossing`)."""
-    cand = [i for i, p in enumerate(pieces) if p["width"] >= cfg.stripe_min_width and 1.2 <= p["length"] <= 5.0]
+    found = _crossing_groups(pieces, cfg, d, g)
+    return [poly for poly, _ in found], {i for _, members in found for i in members}
+
+
+def _stripe_candidates(pieces: list[dict], cfg) -> list[int]:
+    return [i for i, p in enumerate(pieces) if p["width"] >= cfg.stripe_min_width and 1.2 <= p["length"] <= 5.0]
+
+
+def crossings_at_ratios(pieces: list[dict], pieces_at, cfg, d: dict | None = None, g=None
+                        ) -> tuple[list[Polygon], set[int]]:
+    """:func:`find_crossings` on the paint pieces cut at ``paint_ratio`` (``pieces``) and again on
+    those cut at each of the stricter ``crossing_paint_ratios`` (``pieces_at(ratio)``).
+
+    Where the frames do not line up exactly (a pose error of a few tenths of a metre, a turn),
+    the votes of a zebra's 0.5 m stripes smear over its 0.5 m gaps: at a third of the frames the
+    stripes join into one comb-shaped piece and the crossing is lost, while the cells painted in
+    most frames are still the stripes' cores.  The crossings of ``paint_ratio`` are kept, then those
+    of each stricter cut in turn (most stripes first) that overlap no kept one by more than a
+    third of the smaller; the pieces at
+    ``paint_ratio`` inside a kept crossing (half their centre line within 0.3 m of it) are its
+    pieces (not dividers).  The stricter cuts are looked at only where the first has a wide piece."""
+    kept = [poly for poly, _ in _crossing_groups(pieces, cfg, d, g)]
+    if cfg.crossing_paint_ratios and any(p["width"] >= cfg.stripe_min_width for p in pieces):
+        for ratio in cfg.crossing_paint_ratios:
+            found = _crossing_groups(pieces_at(ratio), cfg, d, g)
+            for poly, _ in sorted(found, key=lambda f: (-len(f[1]), -f[0].area)):
+                if all(poly.intersection(k).area <= min(poly.area, k.area) / 3.0 for k in kept):
+                    kept.append(poly)
+    used = set()
+    if kept:
+        zone = shapely.union_all([k.buffer(0.3) for k in kept])
+        for i, p in enumerate(pieces):
+            pts = shapely.points(np.asarray(p["line"], float))
+            if np.count_nonzero(shapely.contains(zone, pts)) * 2 >= len(pts):
+                used.add(i)
+    return kept, used
+
+
+def _crossing_groups(pieces: list[dict], cfg, d: dict | None = None, g=None) -> list[tuple[Polygon, list[int]]]:
+    """(crossing rectangle, the indices of its stripes) of every group of parallel wide stripes."""
+    cand = _stripe_candidates(pieces, cfg)
     if len(cand) < cfg.min_stripes:
-        return [], set()
+        return []
     info = {i: _oriented(pieces[i]) for i in cand}
     sets = DisjointSets(cand)
     cos_tol = math.cos(math.radians(15.0))
@@ -131,7 +172,7 @@ def find_crossings(pieces: list[dict], cfg, d: dict | None = None, g=None) -> tu
     groups: dict[int, list[int]] = {}
     for i in cand:
         groups.setdefault(sets.root(i), []).append(i)
-    polys, used = [], set()
+    found = []
     for members in groups.values():
         if len(members) < cfg.min_stripes:
             continue
@@ -144,6 +185,5 @@ def find_crossings(pieces: list[dict], cfg, d: dict | None = None, g=None) -> tu
             dirs *= np.where(dirs @ dirs[0] < 0, -1.0, 1.0)[:, None]  # one sense
             poly = refine_crossing(poly, dirs.mean(axis=0), d, g)
         if poly.is_valid and poly.area > 1.0:
-            polys.append(poly)
-            used.update(members)
-    return polys, used
+            found.append((poly, members))
+    return found

@@ -36,12 +36,14 @@ from shapely.ops import linemerge
 
 from ..core.annotation import Annotation, Element, load_annotation, save_annotation
 from ..core.clipdir import ClipDir
-from ..core.geometry import GeoOrigin, inverse, world_from_ego
+from ..core.errors import InputError
+from ..core.geometry import GeoOrigin, inverse, transform_points, world_from_ego
+from ..core.io import read_image
 from ..core.products import Calibration, Trajectory
 from ..core.schemas import validate
 from ..ingest.stage import ingest
 from ..metrics.vector import chamfer_ap
-from ..pixelmap.stage import map_poses
+from ..pixelmap.stage import SHOWN_INSET_M, map_poses
 
 #: Trajectory report fields (data_spec/schemas/trajectory.schema.json) that do not apply to true poses.
 _TRUTH_REPORT = {
@@ -115,7 +117,7 @@ def truth_clip_folder(root, clip_id: str, clip_dir, force: bool = False) -> Clip
 
 
 # --------------------------------------------------------------------------- the evaluated area
-def seen_area(clip: ClipDir, step: int = 4, simplify: float = 0.2, inset: float = 1.0):
+def seen_area(clip: ClipDir, step: int = 4, simplify: float = 0.2, inset: float = SHOWN_INSET_M):
     """World area shown by the clip's pixel map (source != none), ``inset`` m in from its
     edge (a curb right at the edge of the view is not really shown), a shapely
     (Multi)Polygon.  The source raster is reduced by ``step`` (a cell is seen when any of
@@ -197,12 +199,30 @@ def evaluate_clip(clip: ClipDir, truth_map, area=None, thresholds=(0.5, 1.0, 1.5
 
 
 # --------------------------------------------------------------------------- truth drawn on the estimated map
-def _truth_to_estimated(true_poses: np.ndarray, est: np.ndarray):
+def _truth_to_estimated(true_poses: np.ndarray, est: np.ndarray, source: np.ndarray | None = None, grid=None):
     """A function moving true world points to where the estimated poses draw them: each
-    point goes into the ego frame of the nearest true pose and back out with that frame's
-    estimated pose (:func:`nearest_frame_mover`)."""
+    point goes into the ego frame of a true pose and back out with that frame's estimated
+    pose -- the frame that wrote the map pixel it lands on (``source``, ``pixelmap_source.png``
+    on ``grid``; :func:`writer_frame_mover`) or, without a source map, the nearest frame
+    (:func:`nearest_frame_mover`)."""
     M = world_from_ego(est) @ inverse(world_from_ego(true_poses))  # (n, 3, 3): est_world_from_true_world per frame
+    if source is not None:
+        return writer_frame_mover(true_poses[:, :2], M, source, grid)
     return nearest_frame_mover(true_poses[:, :2], M)
+
+
+def _densified(coords, step: float = 1.0) -> np.ndarray:
+    """A polyline's points with points added so that none is more than ``step`` from the next."""
+    pts = np.asarray(coords, float)[:, :2]
+    out = [pts[0]]
+    for a, b in zip(pts[:-1], pts[1:]):
+        k = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
+        out.extend(a + (b - a) * t for t in np.arange(1, k + 1) / k)
+    return np.asarray(out)
+
+
+def _moved_by(M: np.ndarray, k: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return np.einsum("nij,nj->ni", M[k][:, :2, :], np.c_[pts, np.ones(len(pts))])
 
 
 def nearest_frame_mover(true_xy: np.ndarray, M: np.ndarray):
@@ -212,14 +232,40 @@ def nearest_frame_mover(true_xy: np.ndarray, M: np.ndarray):
     tree = cKDTree(true_xy)
 
     def move(coords):
-        pts = np.asarray(coords, float)
-        out = [pts[0]]
-        for a, b in zip(pts[:-1], pts[1:]):
-            k = max(1, int(np.ceil(np.linalg.norm(b - a) / 1.0)))
-            out.extend(a + (b - a) * t for t in np.arange(1, k + 1) / k)
-        pts = np.asarray(out)
-        _, k = tree.query(pts)
-        return np.einsum("nij,nj->ni", M[k][:, :2, :], np.c_[pts, np.ones(len(pts))])
+        pts = _densified(coords)
+        return _moved_by(M, tree.query(pts)[1], pts)
+
+    return move
+
+
+def writer_frame_mover(true_xy: np.ndarray, M: np.ndarray, source: np.ndarray, grid, iterations: int = 3):
+    """Like :func:`nearest_frame_mover`, but each point is moved by the transform of the frame that
+    wrote the map pixel it lands on: the pixel map shows every ground point as the newest frame that
+    saw it drew it (``source``: ``pixelmap_source.png``, frame indices on the map's ``grid``), which
+    is some metres before the car reaches it, and with a pose error that changes along the clip
+    the nearest frame's error is not that frame's.  From the nearest frame's position the writer is
+    looked up and the point moved by it, ``iterations`` times (a point whose pixel no frame wrote
+    keeps its last move)."""
+    tree = cKDTree(true_xy)
+    A = grid.pixelmap_from_world()
+    H, W = source.shape
+    n = len(M)
+
+    def move(coords):
+        pts = _densified(coords)
+        k = tree.query(pts)[1]
+        cur = _moved_by(M, k, pts)
+        for _ in range(iterations):
+            uv = np.floor(transform_points(A, cur) + 0.5).astype(np.int64)
+            inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+            s = np.full(len(cur), n, np.int64)  # n: no frame
+            s[inside] = source[uv[inside, 1], uv[inside, 0]]
+            wrote = s < n  # (SOURCE_NONE and beyond: no frame)
+            if np.array_equal(k[wrote], s[wrote]):
+                break
+            k = np.where(wrote, s, k)
+            cur = _moved_by(M, k, pts)
+        return cur
 
     return move
 
@@ -236,11 +282,19 @@ def truth_as_drawn(truth_dir: Path, clip: ClipDir) -> Annotation:
     traj = clip.load_trajectory()
     est, _ = map_poses(clip, traj.poses)  # the refined poses where --refine drew the map
     n = min(len(true_poses), len(est))
-    move = _truth_to_estimated(true_poses[:n], est[:n])
+    source = grid = None
+    if clip.exists("pixelmap_source") and clip.exists("pixelmap_meta"):
+        grid = clip.load_pixelmap(require_image=False).grid
+        source = read_image(clip.path("pixelmap_source"), unchanged=True)
+        if source.dtype != np.uint16 or source.shape != (grid.height, grid.width):
+            raise InputError(f"expected a {grid.width} x {grid.height} uint16 image", clip.path("pixelmap_source"))
+    move = _truth_to_estimated(true_poses[:n], est[:n], source, grid)
     els = []
     for e in truth.elements:
         if isinstance(e.geometry, Polygon):
-            g = Polygon(move(np.asarray(e.geometry.exterior.coords)[:-1]))
+            g = Polygon(move(np.asarray(e.geometry.exterior.coords))[:-1])  # every side densified
+            if not g.is_valid:  # sides moved by two frames can cross: the outline as the map shows it
+                g = max(getattr(g.buffer(0), "geoms", [g.buffer(0)]), key=lambda p: p.area)
         else:
             g = LineString(move(e.geometry.coords)).simplify(0.02)
         els.append(Element(e.id, e.cls, g, dict(e.attributes), 1.0))
@@ -259,4 +313,4 @@ def truth_on_estimated_map(truth_dir: Path, clip_dir: Path) -> int | None:
     return len(ann.elements)
 
 __all__ = ["truth_trajectory", "truth_calibration", "truth_clip_folder", "seen_area", "truth_in_area", "evaluate_clip",
-           "nearest_frame_mover", "truth_as_drawn", "truth_on_estimated_map"]
+           "nearest_frame_mover", "writer_frame_mover", "truth_as_drawn", "truth_on_estimated_map"]

@@ -30,9 +30,12 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
+import shapely
+from shapely.geometry import LineString
+from shapely.ops import substring
 
 from ..core.annotation import Annotation, Element, save_annotation
 from ..core.config import strict_from_dict
@@ -42,8 +45,9 @@ from ..core.stage import ClipStage, StageResult, run_clip_stage
 from ..core.video import VideoReader, threads_per_clip
 from ..pixelmap.ipm import PixelmapConfig, ipm_footprint
 from ..pixelmap.prefetch import Prefetch
-from ..pixelmap.stage import hood_rows_for_clip, map_poses
+from ..pixelmap.stage import SHOWN_INSET_M, hood_rows_for_clip, map_poses, shown_mask
 from .detect import EvidenceGrid, detect_frame
+from .polyline import extend_to_unseen, fill_polys, sample_mask
 from .vector import vectorize
 
 STAGE = "elements"
@@ -105,10 +109,15 @@ class ElementsConfig:
     # ---- crossings
     stripe_min_width: float = 0.3  # m: paint pieces at least this wide are crossing stripes
     min_stripes: int = 3  # a crossing has at least this many stripes
+    crossing_paint_ratios: tuple[float, ...] = (0.6, 0.7)  # stricter paint cuts also searched for crossings (smeared stripes)
+    extend_to_map: bool = True  # ends carried on to the edge of what pixelmap.png shows (when there is one)
     # ---- output
     vertex_spacing: float = 1.5  # m between vertices of the output polylines
     simplify_tolerance: float = 0.1  # m: every output line Douglas-Peucker simplified to this (0: off; ends kept)
     smooth_sigma: float = 1.0  # m: Gaussian smoothing along the lines
+
+    def __post_init__(self):  # a list from JSON: the same config as the tuple (configs are compared)
+        object.__setattr__(self, "crossing_paint_ratios", tuple(float(r) for r in self.crossing_paint_ratios))
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -124,6 +133,8 @@ class ElementsConfig:
             raise BddmapError("invalid elements config: simplify_tolerance must be in [0, 1] m")
         if not 0 < self.paint_ratio <= 1:
             raise BddmapError("invalid elements config: paint_ratio must be in (0, 1]")
+        if not all(self.paint_ratio < r <= 1 for r in self.crossing_paint_ratios):
+            raise BddmapError("invalid elements config: crossing_paint_ratios must be in (paint_ratio, 1]")
         if self.edge_reach and (self.edge_reach < 0.1 or self.edge_window <= 0 or self.edge_smoothness < 0):
             raise BddmapError("invalid elements config: edge_reach must be 0 (off) or at least 0.1 m, edge_window "
                               "positive and edge_smoothness not negative")
@@ -361,7 +372,10 @@ def run_stage(clip, config: ElementsConfig = ElementsConfig(), force: bool = Fal
     def compute() -> Annotation:
         traj = clip.load_trajectory()
         res = _extract_for_clip(clip, manifest, video, traj, config, quiet, evidence, run)
-        return Annotation(clip_id=manifest["clip_id"], geo_origin=traj.origin, elements=res.elements, source="elements")
+        els = res.elements
+        if config.extend_to_map and clip.exists("pixelmap_meta") and clip.exists("pixelmap_source"):
+            els, run["stats"]["ends_extended_to_map"] = extend_to_map(els, clip, config)
+        return Annotation(clip_id=manifest["clip_id"], geo_origin=traj.origin, elements=els, source="elements")
 
     def save(ann: Annotation, record: dict) -> Annotation:
         save_annotation(clip.path("elements"), ann, record)
@@ -375,6 +389,53 @@ def run_stage(clip, config: ElementsConfig = ElementsConfig(), force: bool = Fal
 
     return run_clip_stage(clip, ELEMENTS, stage_cfg, inputs, compute=compute, save=save,
                           load=clip.load_elements, report=report, force=force, clear_rejection=False)
+
+
+def extend_to_map(elements, clip, cfg: ElementsConfig) -> tuple[tuple[Element, ...], int]:
+    """Every divider's and boundary's ends cut back (:func:`_cut_to`) or carried on to the edge of what the clip's pixel map
+    shows (``pixelmap_source.png``'s written pixels, ``pixelmap.stage.SHOWN_INSET_M`` in from their
+    edge, as the reviewer's ruler takes it), as far as the vectorizer carries them to the edge
+    of what its own frames saw (``extend_solid`` / ``extend_dashed`` / ``extend_boundary``), not
+    across a crossing, and simplified again.  The map's frames see farther than the
+    vectorizer's (``PixelmapConfig.max_range`` 22 m and a 3 degree horizon margin against 20 m
+    and 4 degrees; far views are blurred, so the vectorizer does not use them), so a line
+    crossing the last frame's view would otherwise stop 1.5-3 m short of where the map still
+    shows it.  Returns (elements, how many ends moved)."""
+    grid = clip.load_pixelmap(require_image=False).grid
+    shown = shown_mask(clip, grid, SHOWN_INSET_M)
+    crossings = [e.geometry for e in elements if e.cls == "ped_crossing"]
+    blocked = fill_polys(shown.shape, grid, [c.buffer(0.5) for c in crossings]).astype(np.uint8) if crossings else None
+    out, n = [], 0
+    for e in elements:
+        if e.cls in ("divider", "boundary") and isinstance(e.geometry, LineString):
+            reach = cfg.extend_boundary if e.cls == "boundary" else (
+                cfg.extend_dashed if e.attributes.get("style") == "dashed" else cfg.extend_solid)
+            g, cut = _cut_to(e.geometry, shown, grid)
+            line, k = extend_to_unseen(np.asarray(g.coords, float), shown, blocked, grid, reach)
+            if k or cut:
+                g = LineString(line) if k else g
+                # simplified again, or (unsimplified output) the new end given vertices as the rest
+                g = g.simplify(cfg.simplify_tolerance, preserve_topology=False) if cfg.simplify_tolerance else \
+                    g.segmentize(cfg.vertex_spacing)
+                e = replace(e, geometry=g)
+                n += k + cut
+        out.append(e)
+    return tuple(out), n
+
+
+def _cut_to(line: LineString, shown: np.ndarray, grid, step: float = 0.1) -> tuple[LineString, int]:
+    """``line`` with the parts of its ends outside ``shown`` cut off (at most 3 m each, the line
+    kept at least 1 m long; its middle is never cut): (line, how many ends were cut)."""
+    L = line.length
+    s = np.linspace(0.0, L, max(2, int(np.ceil(L / step)) + 1))
+    inside = sample_mask(shown, grid, shapely.get_coordinates(shapely.line_interpolate_point(line, s)))
+    if not inside.any():
+        return line, 0
+    a, b = s[int(np.argmax(inside))], s[len(s) - 1 - int(np.argmax(inside[::-1]))]
+    a, b = (a if a <= 3.0 else 0.0), (b if L - b <= 3.0 else L)
+    if b - a < 1.0 or (a == 0.0 and b == L):
+        return line, 0
+    return substring(line, a, b), int(a > 0) + int(b < L)
 
 
 def _clip_poses(clip, traj, video, cal, n: int, config: ElementsConfig):
@@ -429,4 +490,5 @@ def _extract_for_clip(clip, manifest: dict, video, traj, config: ElementsConfig,
     return res
 
 
-__all__ = ["METHOD_VERSION", "ElementsConfig", "ElementsResult", "EvidencePass", "SharedEvidence", "StageResult", "accumulate", "extract_elements", "run_stage", "STAGE"]
+__all__ = ["METHOD_VERSION", "ElementsConfig", "ElementsResult", "EvidencePass", "SharedEvidence", "StageResult", "accumulate",
+           "extend_to_map", "extract_elements", "run_stage", "STAGE"]

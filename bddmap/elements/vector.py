@@ -9,7 +9,8 @@ documented in ``data_spec/elements.md``; in short:
 1. paint cells (seen by ``min_visits`` frames, painted in ``paint_ratio`` of them)
    -> 8-connected pieces -> centre lines (:func:`paint_pieces`: geodesic distance from
    one end, cells averaged per 0.5 m; short pieces are principal-axis segments);
-2. groups of parallel wide stripes -> pedestrian crossings (:func:`find_crossings`);
+2. groups of parallel wide stripes -> pedestrian crossings (:func:`crossings_at_ratios`: also at
+   stricter paint cuts, where smeared votes join the stripes);
 3. pieces linked across gaps along their direction (:func:`link_pieces`);
 4. the road surface (:func:`road_like`, :func:`edge_bands`, :func:`road_mask`):
    grey, dark ground connected to the driven path, cut off beyond the outermost
@@ -36,7 +37,7 @@ import numpy as np
 from shapely.geometry import LineString, Polygon
 
 from ..core.annotation import Element
-from .crossings import find_crossings
+from .crossings import crossings_at_ratios
 from .dividers import divider_chains, divider_elements, faded_yellow, merge_doubles, on_road, solid_lines
 from .pieces import paint_pieces
 from .polyline import confidence, fill_polys, resample_polyline, world_to_cells
@@ -113,7 +114,9 @@ def vectorize(grid, poses: np.ndarray, cfg) -> tuple[list[Element], dict]:
     res = ras.g.resolution
     pieces = _pieces(ras.paint, ras.g, cfg)
     stats["pieces"] = len(pieces)
-    crossings, used = find_crossings(pieces, cfg, ras.d, ras.g)
+    seen = ras.d["seen"] > 0
+    crossings, used = crossings_at_ratios(
+        pieces, lambda r: _pieces(seen & (ras.d["paint"] >= int(round(255 * r))), ras.g, cfg), cfg, ras.d, ras.g)
     line_pieces = [p for i, p in enumerate(pieces) if i not in used]
     items = divider_chains(line_pieces, ras.d, crossings, res, cfg)
     road = _road(ras, items, crossings, cfg, stats)

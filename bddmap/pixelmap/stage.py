@@ -38,6 +38,7 @@ from ..calibration.hood import estimate_hood
 from ..core.clipdir import file_fingerprint
 from ..core.errors import InputError
 from ..core.geometry import origin_to_json
+from ..core.io import read_image
 from ..core.progress import progress
 from ..core.stage import ClipStage, StageResult, run_clip_stage
 from ..core.video import VideoReader
@@ -84,6 +85,23 @@ def hood_rows_for_clip(video, calibration, frame_count: int, moving=None, margin
     if hood_v is None:
         return 0
     return int(min(H - 2, H - hood_v + int(np.ceil(margin_frac * H))))
+
+
+#: what a pixel map shows: its written pixels this far (m) in from their edge (the last metre at the
+#: edge is the blurred far border of a frame's view, or a curb just at the edge of it)
+SHOWN_INSET_M = 1.0
+
+
+def shown_mask(clip, grid, inset: float = SHOWN_INSET_M) -> np.ndarray:
+    """uint8 mask on the pixel map's ``grid``: the pixels a frame wrote (``pixelmap_source.png``),
+    ``inset`` m in from their edge."""
+    meta = clip.load_json("pixelmap_meta")
+    src = read_image(clip.path("pixelmap_source"), unchanged=True)
+    if src.dtype != np.uint16 or src.shape != (grid.height, grid.width):
+        raise InputError(f"expected a {grid.width} x {grid.height} uint16 image", clip.path("pixelmap_source"))
+    seen = (src != meta.get("source_none", SOURCE_NONE)).astype(np.uint8)
+    r = int(round(inset / grid.resolution))
+    return cv2.erode(seen, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))) if r > 0 else seen
 
 
 def map_poses(clip, poses: np.ndarray | None = None, meta: dict | None = None) -> tuple[np.ndarray, str]:
