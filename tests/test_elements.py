@@ -694,7 +694,8 @@ def test_line_ends_meet_the_edge_of_what_the_map_shows(truth_clip):
     xy = np.asarray(e.geometry.coords)
     assert sample_mask(shown, grid, xy[[0, -1]]).all()  # both ends shown ...
     t = end_tangent(xy, True, reach=3.0)
-    assert not sample_mask(shown, grid, xy[-1:] + 0.5 * t).any()  # ... and 0.5 m beyond the last, nothing is
+    t0 = end_tangent(xy, False, reach=3.0)
+    assert not sample_mask(shown, grid, np.vstack([xy[-1] + 0.5 * t, xy[0] + 0.5 * t0])).any()  # ... 0.5 m beyond: not
     short = replace(e, geometry=substring(e.geometry, 0.0, e.geometry.length - 2.0))
     beyond = replace(e, geometry=LineString(np.vstack([xy, xy[-1] + 2.0 * t])))
     out, n = elements.extend_to_map((short, beyond), clip, ElementsConfig())
@@ -702,3 +703,17 @@ def test_line_ends_meet_the_edge_of_what_the_map_shows(truth_clip):
     for o in out:
         assert np.linalg.norm(np.asarray(o.geometry.coords)[-1] - xy[-1]) < 0.3
     assert elements.extend_to_map((e,), clip, ElementsConfig())[1] == 0  # already there: unchanged
+
+
+def test_worn_dashes_of_a_metre_make_one_line():
+    """Six worn dashes, each only a 1.2 m piece of paint, 10 m apart: linked into one 51 m line
+    (at ``link_min_piece`` 2 m short pieces could only join a line, and none was there)."""
+    from bddmap.elements.dividers import divider_chains
+
+    pieces = [{"line": np.array([[x, 0.02 * k], [x + 1.2, 0.02 * k]]), "length": 1.2, "rows": np.array([0]),
+               "cols": np.array([0]), "area": 0.15 * 1.2} for k, x in enumerate(np.arange(6) * 10.0)]
+    d = {"paint": np.full((1, 1), 200, np.uint8), "yellow": np.zeros((1, 1), np.uint8)}
+    items = divider_chains(pieces, d, [], 0.1, ElementsConfig())
+    assert len(items) == 1 and items[0]["pieces"] == 6 and items[0]["length"] == pytest.approx(51.2, abs=0.1)
+    assert items[0]["painted"] == pytest.approx(7.2)
+    assert divider_chains(pieces, d, [], 0.1, ElementsConfig(link_min_piece=2.0)) == []

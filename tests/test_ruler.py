@@ -116,11 +116,16 @@ def test_the_truth_moves_with_the_frame_that_wrote_its_pixel():
     M = np.stack([np.eye(3), np.eye(3)])
     M[1, 0, 2] = 1.0  # frame 1's estimated pose: 1 m east of its true one
     g = PixelmapGrid(x0=-5.0, y0=5.0, resolution=0.1, width=200, height=100)
-    source = np.full((g.height, g.width), 1, np.uint16)  # frame 1 drew everything ...
-    source[:, :30] = SOURCE_NONE  # ... but the westmost 3 m (x < -2), which no frame wrote
+    source = np.full((g.height, g.width), 1, np.uint16)  # frame 1 drew the north half (y > 0) ...
+    source[50:] = 0  # ... frame 0 the south half ...
+    source[:, :30] = SOURCE_NONE  # ... and no frame the westmost 3 m (x < -2)
     line = [(1.0, 0.5), (2.0, 0.5)]
     assert np.allclose(nearest_frame_mover(true_xy, M)(line), [(1.0, 0.5), (2.0, 0.5)])
     assert np.allclose(writer_frame_mover(true_xy, M, source, g)(line), [(2.0, 0.5), (3.0, 0.5)])
+    south = [(1.0, -0.5), (2.0, -0.5)]  # drawn by frame 0: not moved; near frame 1, by frame 0 too
+    assert np.allclose(writer_frame_mover(true_xy, M, source, g)(south), south)
+    assert np.allclose(writer_frame_mover(true_xy, M, source, g)([(9.0, -2.0)]), [(9.0, -2.0)])
+    assert np.allclose(nearest_frame_mover(true_xy, M)([(9.0, -2.0)]), [(10.0, -2.0)])
     assert np.allclose(writer_frame_mover(true_xy, M, source, g)([(-4.0, 0.5)]), [(-4.0, 0.5)])
     # a point on frame 1's pixels moves with it even where that move lands beyond them; one beside
     # them, on unwritten ground, keeps the nearest frame's move
@@ -128,3 +133,27 @@ def test_the_truth_moves_with_the_frame_that_wrote_its_pixel():
     source[:, 50:60] = 1  # only x in [0, 1) written by frame 1
     assert np.allclose(writer_frame_mover(true_xy, M, source, g)([(0.5, 0.5)]), [(1.5, 0.5)])
     assert np.allclose(writer_frame_mover(true_xy, M, source, g)([(-0.5, 0.5)]), [(-0.5, 0.5)])
+
+
+def test_what_a_map_shows_stops_short_of_its_edges(tmp_path):
+    """``shown_mask``: the written pixels of pixelmap_source.png 1 m in from their edge, the image's
+    own border included (the image is cropped to what was written); a hole no frame wrote too."""
+    import numpy as np
+
+    from bddmap.core.geometry import PixelmapGrid
+    from bddmap.core.io import write_image
+    from bddmap.pixelmap.mosaic import SOURCE_NONE
+    from bddmap.pixelmap.stage import shown_mask
+
+    clip = ClipDir(tmp_path / "c")
+    clip.ensure()
+    src = np.full((100, 400), 7, np.uint16)  # 0.05 m pixels: 5 m x 20 m, all written
+    src[40:60, 200:220] = SOURCE_NONE  # a 1 m hole
+    write_image(clip.path("pixelmap_source"), src)
+    clip.path("pixelmap_meta").write_text('{"source_none": 65535}')
+    g = PixelmapGrid(x0=0.0, y0=0.0, resolution=0.05, width=400, height=100)
+    m = shown_mask(clip, g, 1.0)
+    rows, cols = np.nonzero(m)
+    assert (rows.min(), rows.max(), cols.min(), cols.max()) == (20, 79, 20, 379)
+    assert not m[50, 180:240].any() and m[50, 175] and m[50, 245]  # 1 m around the hole
+    assert shown_mask(clip, g, 0.0).sum() == src.size - 400

@@ -294,7 +294,9 @@ def truth_as_drawn(truth_dir: Path, clip: ClipDir) -> Annotation:
         if isinstance(e.geometry, Polygon):
             g = Polygon(move(np.asarray(e.geometry.exterior.coords))[:-1])  # every side densified
             if not g.is_valid:  # sides moved by two frames can cross: the outline as the map shows it
-                g = max(getattr(g.buffer(0), "geoms", [g.buffer(0)]), key=lambda p: p.area)
+                fixed = g.buffer(0)
+                if not fixed.is_empty:
+                    g = max(getattr(fixed, "geoms", [fixed]), key=lambda p: p.area)
         else:
             g = LineString(move(e.geometry.coords)).simplify(0.02)
         els.append(Element(e.id, e.cls, g, dict(e.attributes), 1.0))

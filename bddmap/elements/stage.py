@@ -81,7 +81,7 @@ class ElementsConfig:
     faded_chroma: float = 21.0  # ... with a mean chroma at least this (yellow; asphalt has a few levels) ...
     faded_clearance: float = 0.3  # ... and at least this far (m) from paint the paint test found
     # ---- dividers
-    link_min_piece: float = 2.0  # m: pieces at least this long are linked; shorter ones join the line they lie on
+    link_min_piece: float = 1.0  # m: pieces at least this long are linked; shorter ones join the line they lie on
     link_gap: float = 12.0  # m: largest gap between pieces of one line (dash gaps, occlusions)
     link_lateral: float = 0.35  # m: largest sideways miss when extending a piece across a gap
     link_angle_deg: float = 12.0  # largest angle between a piece and the gap it jumps
@@ -134,7 +134,8 @@ class ElementsConfig:
         if not 0 < self.paint_ratio <= 1:
             raise BddmapError("invalid elements config: paint_ratio must be in (0, 1]")
         if not all(self.paint_ratio < r <= 1 for r in self.crossing_paint_ratios):
-            raise BddmapError("invalid elements config: crossing_paint_ratios must be in (paint_ratio, 1]")
+            raise BddmapError("invalid elements config: crossing_paint_ratios must be above paint_ratio and at most 1 "
+                              "(set them too when raising paint_ratio; () for none)")
         if self.edge_reach and (self.edge_reach < 0.1 or self.edge_window <= 0 or self.edge_smoothness < 0):
             raise BddmapError("invalid elements config: edge_reach must be 0 (off) or at least 0.1 m, edge_window "
                               "positive and edge_smoothness not negative")
@@ -411,13 +412,16 @@ def extend_to_map(elements, clip, cfg: ElementsConfig) -> tuple[tuple[Element, .
             reach = cfg.extend_boundary if e.cls == "boundary" else (
                 cfg.extend_dashed if e.attributes.get("style") == "dashed" else cfg.extend_solid)
             g, cut = _cut_to(e.geometry, shown, grid)
-            line, k = extend_to_unseen(np.asarray(g.coords, float), shown, blocked, grid, reach)
+            # (a boundary goes on past a crossing, as the vectorizer's own extension lets it)
+            line, k = extend_to_unseen(np.asarray(g.coords, float), shown, None if e.cls == "boundary" else blocked,
+                                       grid, reach)
             if k or cut:
                 g = LineString(line) if k else g
                 # simplified again, or (unsimplified output) the new end given vertices as the rest
                 g = g.simplify(cfg.simplify_tolerance, preserve_topology=False) if cfg.simplify_tolerance else \
                     g.segmentize(cfg.vertex_spacing)
-                e = replace(e, geometry=g)
+                attrs = {**e.attributes, "length_m": round(g.length, 2)} if "length_m" in e.attributes else e.attributes
+                e = replace(e, geometry=g, attributes=attrs)
                 n += k + cut
         out.append(e)
     return tuple(out), n

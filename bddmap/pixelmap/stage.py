@@ -101,7 +101,11 @@ def shown_mask(clip, grid, inset: float = SHOWN_INSET_M) -> np.ndarray:
         raise InputError(f"expected a {grid.width} x {grid.height} uint16 image", clip.path("pixelmap_source"))
     seen = (src != meta.get("source_none", SOURCE_NONE)).astype(np.uint8)
     r = int(round(inset / grid.resolution))
-    return cv2.erode(seen, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))) if r > 0 else seen
+    if r <= 0:
+        return seen
+    # beyond the image nothing was written (the image is cropped to the written pixels)
+    return cv2.erode(seen, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)),
+                     borderType=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def map_poses(clip, poses: np.ndarray | None = None, meta: dict | None = None) -> tuple[np.ndarray, str]:
