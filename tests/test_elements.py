@@ -685,8 +685,7 @@ def test_line_ends_meet_the_edge_of_what_the_map_shows(truth_clip):
     from bddmap.pixelmap.stage import shown_mask
 
     _, clip, _ = truth_clip
-    grid = clip.load_pixelmap(require_image=False).grid
-    shown = shown_mask(clip, grid)
+    shown, grid = shown_mask(clip, clip.load_pixelmap(require_image=False).grid)
     ann = load_annotation(clip.path("elements"))
     lines = [e for e in ann.elements if e.cls in ("divider", "boundary")]
     assert lines

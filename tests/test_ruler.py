@@ -142,18 +142,25 @@ def test_what_a_map_shows_stops_short_of_its_edges(tmp_path):
 
     from bddmap.core.geometry import PixelmapGrid
     from bddmap.core.io import write_image
+    from bddmap.elements.polyline import sample_mask
     from bddmap.pixelmap.mosaic import SOURCE_NONE
     from bddmap.pixelmap.stage import shown_mask
 
     clip = ClipDir(tmp_path / "c")
     clip.ensure()
-    src = np.full((100, 400), 7, np.uint16)  # 0.05 m pixels: 5 m x 20 m, all written
-    src[40:60, 200:220] = SOURCE_NONE  # a 1 m hole
+    src = np.full((100, 401), 7, np.uint16)  # 0.05 m pixels: 5 m x 20 m, all written ...
+    src[40:60, 200:220] = SOURCE_NONE  # ... but a 1 m hole (x 10-11 m, y -2..-3 m)
     write_image(clip.path("pixelmap_source"), src)
     clip.path("pixelmap_meta").write_text('{"source_none": 65535}')
-    g = PixelmapGrid(x0=0.0, y0=0.0, resolution=0.05, width=400, height=100)
-    m = shown_mask(clip, g, 1.0)
-    rows, cols = np.nonzero(m)
-    assert (rows.min(), rows.max(), cols.min(), cols.max()) == (20, 79, 20, 379)
-    assert not m[50, 180:240].any() and m[50, 175] and m[50, 245]  # 1 m around the hole
-    assert shown_mask(clip, g, 0.0).sum() == src.size - 400
+    g = PixelmapGrid(x0=0.0, y0=0.0, resolution=0.05, width=401, height=100)
+    m, mg = shown_mask(clip, g, 1.0)
+
+    def shown(*xy):
+        return sample_mask(m, mg, np.array(xy, float)).tolist()
+
+    assert shown((5.0, -2.5), (15.0, -2.5), (1.4, -1.4), (18.6, -3.6)) == [True] * 4
+    assert shown((0.6, -2.5), (19.4, -2.5), (5.0, -0.6), (5.0, -4.4)) == [False] * 4  # the border
+    assert shown((10.5, -2.5), (9.4, -2.5), (11.6, -2.5), (10.5, -1.4)) == [False] * 4  # the hole
+    assert shown((8.5, -2.5), (12.6, -2.5)) == [True] * 2
+    m0, _ = shown_mask(clip, g, 0.0)
+    assert m0.sum() == m0.size - 25  # only the hole's 5 x 5 blocks unwritten

@@ -402,8 +402,7 @@ def extend_to_map(elements, clip, cfg: ElementsConfig) -> tuple[tuple[Element, .
     and 4 degrees; far views are blurred, so the vectorizer does not use them), so a line
     crossing the last frame's view would otherwise stop 1.5-3 m short of where the map still
     shows it.  Returns (elements, how many ends moved)."""
-    grid = clip.load_pixelmap(require_image=False).grid
-    shown = shown_mask(clip, grid, SHOWN_INSET_M)
+    shown, grid = shown_mask(clip, clip.load_pixelmap(require_image=False).grid, SHOWN_INSET_M)
     crossings = [e.geometry for e in elements if e.cls == "ped_crossing"]
     blocked = fill_polys(shown.shape, grid, [c.buffer(0.5) for c in crossings]).astype(np.uint8) if crossings else None
     out, n = [], 0

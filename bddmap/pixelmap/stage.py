@@ -37,7 +37,7 @@ import numpy as np
 from ..calibration.hood import estimate_hood
 from ..core.clipdir import file_fingerprint
 from ..core.errors import InputError
-from ..core.geometry import origin_to_json
+from ..core.geometry import PixelmapGrid, origin_to_json
 from ..core.io import read_image
 from ..core.progress import progress
 from ..core.stage import ClipStage, StageResult, run_clip_stage
@@ -92,20 +92,33 @@ def hood_rows_for_clip(video, calibration, frame_count: int, moving=None, margin
 SHOWN_INSET_M = 1.0
 
 
-def shown_mask(clip, grid, inset: float = SHOWN_INSET_M) -> np.ndarray:
-    """uint8 mask on the pixel map's ``grid``: the pixels a frame wrote (``pixelmap_source.png``),
-    ``inset`` m in from their edge."""
+def shown_mask(clip, grid, inset: float = SHOWN_INSET_M, step: int = 4):
+    """What the pixel map on ``grid`` shows: (uint8 mask, its ``PixelmapGrid``), on blocks of
+    ``step`` x ``step`` pixels (0.2 m at the default 0.05 m): a block is shown when a frame wrote one
+    of its pixels (``pixelmap_source.png``; as ``elements.evaluate.seen_area`` takes it) and it lies
+    ``inset`` m in from the unwritten ones, the ground beyond the image's border included (the
+    image is cropped to the written pixels)."""
     meta = clip.load_json("pixelmap_meta")
     src = read_image(clip.path("pixelmap_source"), unchanged=True)
     if src.dtype != np.uint16 or src.shape != (grid.height, grid.width):
         raise InputError(f"expected a {grid.width} x {grid.height} uint16 image", clip.path("pixelmap_source"))
-    seen = (src != meta.get("source_none", SOURCE_NONE)).astype(np.uint8)
-    r = int(round(inset / grid.resolution))
-    if r <= 0:
-        return seen
-    # beyond the image nothing was written (the image is cropped to the written pixels)
-    return cv2.erode(seen, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)),
-                     borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    none = int(meta.get("source_none", SOURCE_NONE))
+    h, w = src.shape
+    H, W = -(-h // step) * step, -(-w // step) * step
+    if (H, W) != (h, w):
+        src = cv2.copyMakeBorder(src, 0, H - h, 0, W - w, cv2.BORDER_CONSTANT, value=none)
+    # any pixel of a block written: its smallest index is not "none" (none is the largest value);
+    # the block minimum by a min filter anchored at the block's first pixel (fast, unlike a reshape)
+    block_min = cv2.erode(src, np.ones((step, step), np.uint8), anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+    seen = (block_min[::step, ::step] < none).astype(np.uint8)
+    half = grid.resolution * (step - 1) / 2.0
+    coarse = PixelmapGrid(x0=grid.x0 + half, y0=grid.y0 - half, resolution=grid.resolution * step,
+                          width=W // step, height=H // step)
+    r = int(round(inset / coarse.resolution))
+    if r > 0:
+        seen = cv2.erode(seen, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)),
+                         borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return seen, coarse
 
 
 def map_poses(clip, poses: np.ndarray | None = None, meta: dict | None = None) -> tuple[np.ndarray, str]:
