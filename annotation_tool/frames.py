@@ -18,10 +18,9 @@ import numpy as np
 from bddmap.core.clipdir import ClipDir
 from bddmap.core.errors import InputError
 from bddmap.core.geometry import PixelmapGrid, project_ego_points, transform_points, world_from_ego
-from bddmap.core.io import read_image
 from bddmap.core.video import VideoReader
 from bddmap.pixelmap.ipm import PixelmapConfig, ipm_footprint
-from bddmap.pixelmap.stage import map_poses
+from bddmap.pixelmap.stage import map_poses, read_source
 
 __all__ = ["FrameHit", "FrameLocator"]
 
@@ -88,9 +87,7 @@ class FrameLocator:
         cal = clip.load_calibration()
         source = None
         if clip.exists("pixelmap_source"):
-            source = read_image(clip.path("pixelmap_source"), unchanged=True)
-            if source.dtype != np.uint16 or source.shape != (pm.grid.height, pm.grid.width):
-                raise InputError(f"expected a {pm.grid.width} x {pm.grid.height} uint16 image", clip.path("pixelmap_source"))
+            source = read_source(clip, pm.grid)
         cfg_json = ((pm.meta.get("produced_by") or {}).get("config") or {}).get("pixelmap") or {}
         known = PixelmapConfig.__dataclass_fields__
         cfg = PixelmapConfig(**{k: v for k, v in cfg_json.items() if k in known})

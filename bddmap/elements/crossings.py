@@ -108,22 +108,13 @@ def refine_crossing(poly: Polygon, along: np.ndarray, d: dict, g, margin: float 
     return out if out.is_valid else poly
 
 
-def find_crossings(pieces: list[dict], cfg, d: dict | None = None, g=None) -> tuple[list[Polygon], set[int]]:
-    """Groups of parallel wide stripes -> crossing rectangles; returns (polygons, piece indices used).
-    With the evidence rasters ``d`` on grid ``g`` each rectangle's sides are refined
-    (:func:`refine_crossing`)."""
-    found = _crossing_groups(pieces, cfg, d, g)
-    return [poly for poly, _ in found], {i for _, members in found for i in members}
-
-
-def _stripe_candidates(pieces: list[dict], cfg) -> list[int]:
-    return [i for i, p in enumerate(pieces) if p["width"] >= cfg.stripe_min_width and 1.2 <= p["length"] <= 5.0]
-
-
 def crossings_at_ratios(pieces: list[dict], pieces_at, cfg, d: dict | None = None, g=None
                         ) -> tuple[list[Polygon], set[int]]:
-    """:func:`find_crossings` on the paint pieces cut at ``paint_ratio`` (``pieces``) and again on
-    those cut at each of the stricter ``crossing_paint_ratios`` (``pieces_at(ratio)``).
+    """Groups of parallel wide stripes -> crossing rectangles (with the evidence rasters ``d`` on
+    grid ``g`` each rectangle's sides refined, :func:`refine_crossing`); returns (polygons, the
+    indices of the pieces they use).  Searched on the paint pieces cut at ``paint_ratio``
+    (``pieces``) and again on those cut at each of the stricter ``crossing_paint_ratios``
+    (``pieces_at(ratio)``).
 
     Where the frames do not line up exactly (a pose error of a few tenths of a metre, a turn),
     the votes of a zebra's 0.5 m stripes smear over its 0.5 m gaps: at a third of the frames the
@@ -152,7 +143,7 @@ def crossings_at_ratios(pieces: list[dict], pieces_at, cfg, d: dict | None = Non
 
 def _crossing_groups(pieces: list[dict], cfg, d: dict | None = None, g=None) -> list[tuple[Polygon, list[int]]]:
     """(crossing rectangle, the indices of its stripes) of every group of parallel wide stripes."""
-    cand = _stripe_candidates(pieces, cfg)
+    cand = [i for i, p in enumerate(pieces) if p["width"] >= cfg.stripe_min_width and 1.2 <= p["length"] <= 5.0]
     if len(cand) < cfg.min_stripes:
         return []
     info = {i: _oriented(pieces[i]) for i in cand}

@@ -36,14 +36,12 @@ from shapely.ops import linemerge
 
 from ..core.annotation import Annotation, Element, load_annotation, save_annotation
 from ..core.clipdir import ClipDir
-from ..core.errors import InputError
 from ..core.geometry import GeoOrigin, inverse, transform_points, world_from_ego
-from ..core.io import read_image
 from ..core.products import Calibration, Trajectory
 from ..core.schemas import validate
 from ..ingest.stage import ingest
 from ..metrics.vector import chamfer_ap
-from ..pixelmap.stage import SHOWN_INSET_M, map_poses
+from ..pixelmap.stage import SHOWN_INSET_M, map_poses, read_source
 
 #: Trajectory report fields (data_spec/schemas/trajectory.schema.json) that do not apply to true poses.
 _TRUTH_REPORT = {
@@ -285,9 +283,7 @@ def truth_as_drawn(truth_dir: Path, clip: ClipDir) -> Annotation:
     source = grid = None
     if clip.exists("pixelmap_source") and clip.exists("pixelmap_meta"):
         grid = clip.load_pixelmap(require_image=False).grid
-        source = read_image(clip.path("pixelmap_source"), unchanged=True)
-        if source.dtype != np.uint16 or source.shape != (grid.height, grid.width):
-            raise InputError(f"expected a {grid.width} x {grid.height} uint16 image", clip.path("pixelmap_source"))
+        source = read_source(clip, grid)
     move = _truth_to_estimated(true_poses[:n], est[:n], source, grid)
     els = []
     for e in truth.elements:

@@ -92,17 +92,23 @@ def hood_rows_for_clip(video, calibration, frame_count: int, moving=None, margin
 SHOWN_INSET_M = 1.0
 
 
+def read_source(clip, grid) -> np.ndarray:
+    """A clip folder's ``pixelmap_source.png`` (the frame that wrote each pixel), checked against the
+    map's ``grid``: ``InputError`` unless it is a uint16 image of the grid's size."""
+    src = read_image(clip.path("pixelmap_source"), unchanged=True)
+    if src.dtype != np.uint16 or src.shape != (grid.height, grid.width):
+        raise InputError(f"expected a {grid.width} x {grid.height} uint16 image", clip.path("pixelmap_source"))
+    return src
+
+
 def shown_mask(clip, grid, inset: float = SHOWN_INSET_M, step: int = 4):
     """What the pixel map on ``grid`` shows: (uint8 mask, its ``PixelmapGrid``), on blocks of
     ``step`` x ``step`` pixels (0.2 m at the default 0.05 m): a block is shown when a frame wrote one
     of its pixels (``pixelmap_source.png``; as ``elements.evaluate.seen_area`` takes it) and it lies
     ``inset`` m in from the unwritten ones, the ground beyond the image's border included (the
     image is cropped to the written pixels)."""
-    meta = clip.load_json("pixelmap_meta")
-    src = read_image(clip.path("pixelmap_source"), unchanged=True)
-    if src.dtype != np.uint16 or src.shape != (grid.height, grid.width):
-        raise InputError(f"expected a {grid.width} x {grid.height} uint16 image", clip.path("pixelmap_source"))
-    none = int(meta.get("source_none", SOURCE_NONE))
+    src = read_source(clip, grid)
+    none = int(clip.load_json("pixelmap_meta").get("source_none", SOURCE_NONE))
     h, w = src.shape
     H, W = -(-h // step) * step, -(-w // step) * step
     if (H, W) != (h, w):
