@@ -12,7 +12,7 @@ intersection / mixed in turn, default noise), the whole pipeline (``bddmap build
 Per build:
 
 * **marking error** (m): the painted lines of the pixel map against the true lines as the
-  clip's own poses draw them (``bddmap.elements.evaluate.truth_as_drawn``, then
+  clip's own poses and camera draw them (``bddmap.elements.evaluate.truth_as_drawn``, then
   ``bddmap.pixelmap.quality.marking_alignment``): the median and 90th percentile of
   |offset|; what a reviewer sees as blur and ghosting, whatever the map's placement;
 * **scale**: the similarity (Umeyama) that best carries the trajectory onto the true one;

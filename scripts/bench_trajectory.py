@@ -22,8 +22,8 @@ carried onto the map's poses three ways:
 * ``local``: by a rigid fit of the poses to the truth per 30 m of road (``windowed_truth``:
   what is left is the map's own distortion at a BEV sample's scale); the fusion's verdict;
 * ``rigid``: by one rigid fit for the whole clip (keeps the slow drift within the clip);
-* ``drawn``: as the map's own poses draw them (``truth_as_drawn``, the reviewer's ruler: the
-  frame that wrote a marking and the pose nearest it share most of their error).
+* ``drawn``: as the map's own poses and camera draw them (``truth_as_drawn``, the reviewer's
+  ruler: each true point as the frame that wrote its map pixel drew it).
 
 The fusion would be on by default only if it is better than the GPS alone on at least 90 %
 of the held-out clips (seeds 100 on; the refinement was tuned on seeds 1-4).

@@ -5,11 +5,12 @@
 2. ``bddmap build-dataset``: the real pipeline (trajectory, calibration, pixel map,
    pre-annotations) over all of them, with the rejection report.
 3. Annotations "from the truth", as a reviewer would draw them on each pixel map:
-   the pixel map is built with the *estimated* poses, so a marking appears where the
-   estimated pose of the frame that saw it puts it.  Every true vertex is moved
-   accordingly (into the ego frame of the nearest true pose, back out with that
-   frame's estimated pose) and written as the clip's ``annotation.json``.  The
-   per-frame ground truth in the ego grid is then the truth itself.
+   the pixel map is built with the *estimated* poses and camera, so a marking appears where
+   the frame that wrote its map pixel drew it.  Every true line, densified to 1 m, is moved
+   accordingly (into that frame's true ego frame, through the true camera into the image,
+   onto the ground through the estimated camera, out with the frame's estimated pose:
+   ``bddmap.elements.evaluate.truth_as_drawn``) and written as the clip's
+   ``annotation.json``.  The per-frame ground truth in the ego grid is then the truth itself.
 4. ``bddmap train --stage frontend --augment`` (a time budget) and ``--stage fusion`` (cpu preset, the
    gated prior, the Lovasz term, class weights 1,3,3,3; an epoch budget, 2 threads).
 5. ``bddmap benchmark --register`` on the val split: Overwrite, Maxpool, NeMO at pose noise 0, 0.1,

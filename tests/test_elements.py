@@ -144,6 +144,75 @@ def test_truth_on_estimated_map_with_true_poses_is_the_truth(truth_clip, tmp_pat
     assert truth_on_estimated_map(r.truth_dir, dst.root) is None
 
 
+def test_truth_on_estimated_map_follows_the_estimated_camera(truth_clip, tmp_path):
+    """With the true poses but a calibration whose camera height is 8 % high, every truth point is
+    drawn 8 % farther from the frame that saw it (here the nearest: no source map) -- where the
+    map shows it."""
+    import shutil
+
+    import numpy as np
+    import shapely
+    from shapely.geometry import Polygon
+
+    from bddmap.core.clipdir import ClipDir
+    from bddmap.core.products import Calibration
+
+    r, clip, _ = truth_clip
+    dst = ClipDir(tmp_path / r.clip_id).ensure()
+    shutil.copy(clip.path("trajectory"), dst.path("trajectory"))
+    cal = clip.load_calibration()
+    high = Calibration.from_json({**cal.to_json(r.clip_id), "camera_height": 1.08 * cal.camera_height})
+    dst.save_json("calibration", high.to_json(r.clip_id), {"stage": "test"})
+    assert dst.load_calibration().camera_height == pytest.approx(1.08 * cal.camera_height)
+    truth_on_estimated_map(r.truth_dir, dst.root)
+    frames = shapely.points(clip.load_trajectory().poses[:, :2])
+    truth, ann = load_annotation(r.map), dst.load_annotation()
+    checked = 0
+    for a, t in zip(ann.elements, truth.elements):
+        line_t, line_a = (g.exterior if isinstance(g, Polygon) else g for g in (t.geometry, a.geometry))
+        k = int(np.argmin(shapely.distance(frames, line_t)))  # the frame nearest the line is the nearest of its nearest point
+        d_t, d_a = line_t.distance(frames[k]), line_a.distance(frames[k])
+        if d_t > 3.0:
+            assert d_a == pytest.approx(1.08 * d_t, abs=0.05), (t.id, d_t, d_a)
+            checked += 1
+    assert checked >= 2
+
+
+def test_a_pitch_error_does_not_fold_the_far_truth_onto_the_map(truth_clip, tmp_path):
+    """The estimated camera's horizon lies some h / pitch error from each frame (160 m for 0.5 deg);
+    true lines run farther than that past the clip's ends (the world's roads go on), and carried
+    through the camera there they would fold back over the map.  Within what the map shows the
+    truth keeps its elements and its length (a pitch error moves the far ground, not what is near)."""
+    import math
+    import shutil
+
+    from bddmap.core.clipdir import ClipDir
+    from bddmap.core.products import Calibration
+    from bddmap.elements.evaluate import seen_area, truth_as_drawn, truth_in_area
+
+    r, clip, _ = truth_clip
+    truth = load_annotation(r.map)
+    traj = clip.load_trajectory()
+    end = np.array([traj.x[-1], traj.y[-1]])
+    far = max(float(np.max(np.hypot(*(np.asarray(e.geometry.coords)[:, :2] - end).T)))
+              for e in truth.elements if e.cls != "ped_crossing")
+    assert far > 200.0  # the truth runs on beyond the horizon of a camera 0.5 deg off
+
+    def drawn(pitch_error_deg: float):
+        copy = ClipDir(shutil.copytree(clip.root, tmp_path / f"p{pitch_error_deg}"))
+        cal = clip.load_calibration()
+        off = Calibration.from_json({**cal.to_json(r.clip_id), "pitch": cal.pitch + math.radians(pitch_error_deg)})
+        copy.save_json("calibration", off.to_json(r.clip_id), {"stage": "test"})
+        t = truth_in_area(truth_as_drawn(r.truth_dir, copy), seen_area(copy))
+        return len(t.elements), sum(e.geometry.length for e in t.elements if e.cls != "ped_crossing"), t
+
+    n0, len0, _ = drawn(0.0)
+    for err in (-0.5, 1.0):
+        n, length, t = drawn(err)
+        assert n == n0 and length == pytest.approx(len0, rel=0.05), (err, n, n0, length, len0)
+        assert max(abs(c) for e in t.elements for c in np.asarray(e.geometry.bounds)) < 1e4
+
+
 def test_config_refuses_unknown_keys():
     assert ElementsConfig.from_json({"frame_step": 2}).frame_step == 2
     with pytest.raises(BddmapError, match="unknown key"):

@@ -135,6 +135,27 @@ def test_the_truth_moves_with_the_frame_that_wrote_its_pixel():
     assert np.allclose(writer_frame_mover(true_xy, M, source, g)([(-0.5, 0.5)]), [(-0.5, 0.5)])
 
 
+def test_the_truth_is_seen_by_the_true_camera_and_drawn_by_the_estimated_one():
+    """A camera height 10 % high draws the ground 10 % farther from the camera, to the side as
+    ahead; a pitch too low draws the far ground farther still; the same camera draws it in place."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from bddmap.core.geometry import transform_points
+    from bddmap.core.products import Calibration
+    from bddmap.elements.evaluate import ground_as_seen
+
+    cam = Calibration(width=640, height_px=360, focal=350.0, yaw=0.01, pitch=0.06, roll=0.0, camera_height=1.4)
+    pts = np.array([[6.0, 0.0], [10.0, 5.0], [20.0, -3.5]])
+    assert np.allclose(transform_points(ground_as_seen(cam, cam), pts), pts)
+    high = replace(cam, camera_height=1.54)
+    assert np.allclose(transform_points(ground_as_seen(cam, high), pts), 1.1 * pts)
+    low = transform_points(ground_as_seen(cam, replace(cam, pitch=0.05)), pts)
+    far = np.hypot(*low.T) / np.hypot(*pts.T)
+    assert far[0] > 1.0 and far[2] > far[1] > far[0]  # the farther, the more
+
+
 def test_what_a_map_shows_stops_short_of_its_edges(tmp_path):
     """``shown_mask``: the written pixels of pixelmap_source.png 1 m in from their edge, the image's
     own border included (the image is cropped to what was written); a hole no frame wrote too."""

@@ -36,7 +36,7 @@ from shapely.ops import linemerge
 
 from ..core.annotation import Annotation, Element, load_annotation, save_annotation
 from ..core.clipdir import ClipDir
-from ..core.geometry import GeoOrigin, inverse, transform_points, world_from_ego
+from ..core.geometry import GeoOrigin, image_from_ego_ground, inverse, transform_points, world_from_ego
 from ..core.products import Calibration, Trajectory
 from ..core.schemas import validate
 from ..ingest.stage import ingest
@@ -197,16 +197,36 @@ def evaluate_clip(clip: ClipDir, truth_map, area=None, thresholds=(0.5, 1.0, 1.5
 
 
 # --------------------------------------------------------------------------- truth drawn on the estimated map
-def _truth_to_estimated(true_poses: np.ndarray, est: np.ndarray, source: np.ndarray | None = None, grid=None):
-    """A function moving true world points to where the estimated poses draw them: each
-    point goes into the ego frame of a true pose and back out with that frame's estimated
-    pose -- the frame that wrote the map pixel it lands on (``source``, ``pixelmap_source.png``
-    on ``grid``; :func:`writer_frame_mover`) or, without a source map, the nearest frame
-    (:func:`nearest_frame_mover`)."""
-    M = world_from_ego(est) @ inverse(world_from_ego(true_poses))  # (n, 3, 3): est_world_from_true_world per frame
+def _truth_to_estimated(true_poses: np.ndarray, est: np.ndarray, source: np.ndarray | None = None, grid=None,
+                        ground: np.ndarray | None = None):
+    """A function moving true world points to where the estimated poses and camera draw them: each
+    point goes into the ego frame of a true pose, through the true camera into the image, back onto
+    the ground through the estimated camera (``ground``: :func:`ground_as_seen`; None: the same
+    camera) and out with that frame's estimated pose -- the frame that wrote the map pixel it lands
+    on (``source``, ``pixelmap_source.png`` on ``grid``; :func:`writer_frame_mover`) or, without a
+    source map, the nearest frame (:func:`nearest_frame_mover`)."""
+    E = inverse(world_from_ego(true_poses))  # (n, 3, 3): true ego from true world per frame
+    M = world_from_ego(est) @ E  # (n, 3, 3): est_world_from_true_world per frame (the poses alone)
+    camera = None if ground is None else (E, np.asarray(ground, float))
     if source is not None:
-        return writer_frame_mover(true_poses[:, :2], M, source, grid)
-    return nearest_frame_mover(true_poses[:, :2], M)
+        return writer_frame_mover(true_poses[:, :2], M, source, grid, camera=camera)
+    return nearest_frame_mover(true_poses[:, :2], M, camera=camera)
+
+
+#: no frame draws ground farther than this from it (the pixel map's views reach 22 m ahead): beyond,
+#: and near the estimated camera's horizon, a point is moved by its frame's pose alone
+DRAWN_RANGE_M = 40.0
+
+
+def ground_as_seen(true_cal: Calibration, est_cal: Calibration) -> np.ndarray:
+    """3x3 homography: a ground point of the ego frame (x, y, 1) -> where the map puts it, in the
+    same ego frame: the pixel the true camera sees it at, cast onto the ground with the estimated
+    camera (``calibration.json``).  A camera height off by a factor scales the ground about the
+    camera by it; a pitch off tilts the far ground nearer or farther.  The identity when both
+    cameras are the same."""
+    C = np.linalg.inv(image_from_ego_ground(est_cal.K, est_cal.camera_from_ego)) @ image_from_ego_ground(
+        true_cal.K, true_cal.camera_from_ego)
+    return C / C[2, 2]
 
 
 def _densified(coords, step: float = 1.0) -> np.ndarray:
@@ -219,24 +239,38 @@ def _densified(coords, step: float = 1.0) -> np.ndarray:
     return np.asarray(out)
 
 
-def _moved_by(M: np.ndarray, k: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    return np.einsum("nij,nj->ni", M[k][:, :2, :], np.c_[pts, np.ones(len(pts))])
+def _moved_by(M: np.ndarray, k: np.ndarray, pts: np.ndarray, camera=None) -> np.ndarray:
+    """``pts`` (N, 2), each moved by the rigid 3x3 ``M[k]``; with ``camera`` = (``E``, ``C``) (the
+    frames' true ego-from-world transforms, the ground as the estimated camera draws it:
+    :func:`ground_as_seen`) first carried by ``C`` in frame ``k``'s ego frame, where the frame can
+    have drawn it (within ``DRAWN_RANGE_M``, well below the estimated horizon: ``C``'s line at
+    infinity, some h / pitch error away, is never crossed)."""
+    h = np.c_[pts, np.ones(len(pts))]
+    if camera is not None:
+        E, C = camera
+        q = np.einsum("nij,nj->ni", E[k], h)  # in frame k's true ego frame
+        s = q @ C.T
+        ok = (np.abs(q[:, 0]) <= DRAWN_RANGE_M) & (np.abs(q[:, 1]) <= DRAWN_RANGE_M) & (s[:, 2] > 0.5)
+        q[ok] = s[ok] / s[ok, 2:3]
+        h = np.einsum("nij,nj->ni", inverse(E[k]), q)
+    return np.einsum("nij,nj->ni", M[k][:, :2, :], h)
 
 
-def nearest_frame_mover(true_xy: np.ndarray, M: np.ndarray):
+def nearest_frame_mover(true_xy: np.ndarray, M: np.ndarray, camera=None):
     """A function moving true world points (a polyline's coordinates) by the 3x3 transform ``M[k]``
     of the true position ``true_xy[k]`` nearest each; the points are densified to <= 1 m first,
-    so the warp follows the pose error along long elements."""
+    so the warp follows the pose error along long elements; ``camera`` (see :func:`_moved_by`): the
+    estimated camera's drawing too."""
     tree = cKDTree(true_xy)
 
     def move(coords):
         pts = _densified(coords)
-        return _moved_by(M, tree.query(pts)[1], pts)
+        return _moved_by(M, tree.query(pts)[1], pts, camera)
 
     return move
 
 
-def writer_frame_mover(true_xy: np.ndarray, M: np.ndarray, source: np.ndarray, grid, iterations: int = 3):
+def writer_frame_mover(true_xy: np.ndarray, M: np.ndarray, source: np.ndarray, grid, iterations: int = 3, camera=None):
     """Like :func:`nearest_frame_mover`, but each point is moved by the transform of the frame that
     wrote the map pixel it lands on: the pixel map shows every ground point as the newest frame that
     saw it drew it (``source``: ``pixelmap_source.png``, frame indices on the map's ``grid``), which
@@ -252,7 +286,7 @@ def writer_frame_mover(true_xy: np.ndarray, M: np.ndarray, source: np.ndarray, g
     def move(coords):
         pts = _densified(coords)
         k = tree.query(pts)[1]
-        cur = _moved_by(M, k, pts)
+        cur = _moved_by(M, k, pts, camera)
         for _ in range(iterations):
             uv = np.floor(transform_points(A, cur) + 0.5).astype(np.int64)
             inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
@@ -262,7 +296,7 @@ def writer_frame_mover(true_xy: np.ndarray, M: np.ndarray, source: np.ndarray, g
             if np.array_equal(k[wrote], s[wrote]):
                 break
             k = np.where(wrote, s, k)
-            cur = _moved_by(M, k, pts)
+            cur = _moved_by(M, k, pts, camera)
         return cur
 
     return move
@@ -271,8 +305,12 @@ def writer_frame_mover(true_xy: np.ndarray, M: np.ndarray, source: np.ndarray, g
 def truth_as_drawn(truth_dir: Path, clip: ClipDir) -> Annotation:
     """The true map of a synthetic clip as a reviewer would draw it on the clip's pixel map: the
     pixel map is built with the *estimated* poses (``pixelmap.stage.map_poses``: the refined ones
-    where ``--refine`` made it), so a marking appears where the estimated pose of the frame that
-    saw it puts it (the reviewer's truth, ``bddmap.elements.ruler``)."""
+    where ``--refine`` made it) and the *estimated* camera, so a marking appears where the frame
+    that saw it puts it: seen by the true camera, cast onto the ground by the estimated one
+    (:func:`ground_as_seen`; a camera height 9 % high draws a boundary 5 m to the side 0.45 m
+    farther out) and placed by that frame's estimated pose (the reviewer's truth,
+    ``bddmap.elements.ruler``).  Without ``camera.json`` in ``truth_dir`` or ``calibration.json``
+    in the clip, the camera is taken as right."""
     truth_dir = Path(truth_dir)
     truth = load_annotation(truth_dir / "map.json")
     P = json.loads((truth_dir / "poses.json").read_text())
@@ -284,7 +322,10 @@ def truth_as_drawn(truth_dir: Path, clip: ClipDir) -> Annotation:
     if clip.exists("pixelmap_source") and clip.exists("pixelmap_meta"):
         grid = clip.load_pixelmap(require_image=False).grid
         source = read_source(clip, grid)
-    move = _truth_to_estimated(true_poses[:n], est[:n], source, grid)
+    ground = None
+    if (truth_dir / "camera.json").is_file() and clip.exists("calibration"):
+        ground = ground_as_seen(truth_calibration(truth_dir / "camera.json"), clip.load_calibration())
+    move = _truth_to_estimated(true_poses[:n], est[:n], source, grid, ground)
     els = []
     for e in truth.elements:
         if isinstance(e.geometry, Polygon):
@@ -311,4 +352,4 @@ def truth_on_estimated_map(truth_dir: Path, clip_dir: Path) -> int | None:
     return len(ann.elements)
 
 __all__ = ["truth_trajectory", "truth_calibration", "truth_clip_folder", "seen_area", "truth_in_area", "evaluate_clip",
-           "nearest_frame_mover", "writer_frame_mover", "truth_as_drawn", "truth_on_estimated_map"]
+           "ground_as_seen", "nearest_frame_mover", "writer_frame_mover", "truth_as_drawn", "truth_on_estimated_map"]
