@@ -237,3 +237,62 @@ def test_candidates_retry_below_one_is_refused():
     assert CalibrationConfig(candidates_retry=1.0).check().candidates_retry == 1.0
     with pytest.raises(InputError, match="candidates_retry"):
         CalibrationConfig(candidates_retry=0.5).check()
+
+
+def test_where_the_motion_gives_no_height_the_scale_check_does(synth_clip, tmp_path):
+    """A painted lane whose height from motion is not clear (here switched off) and a lane-width
+    prior 6 % wide: the prior's height is 6 % high, the scale check's ratio (about 0.94, within its
+    10 %) gives the height the GPS agrees with; switched off, the prior's height stays.  A prior so
+    far off that the ratio disagrees keeps the prior's height (and its warning)."""
+    from dataclasses import replace
+
+    from bddmap.calibration.config import CalibrationConfig
+    from bddmap.calibration.stage import calibrate
+
+    clip = synth_clip(**CLIP)
+    true_h = json.loads(Path(clip.camera).read_text())["camera_height"]
+    inputs = calibration_inputs(clip.video, clip.info, tmp_path / "clip")
+    base = CalibrationConfig(lane_width=1.06 * lane_width(clip), motion=replace(CalibrationConfig().motion, enabled=False))
+    prior = calibrate(clip.video, config=replace(base, height_from_scale_check=False), **inputs)
+    assert prior.method["height_source"] == "lane_width" and "height" not in prior.quality
+    assert prior.camera_height == pytest.approx(1.06 * true_h, rel=0.02)
+    cal = calibrate(clip.video, config=base, **inputs)
+    validate("calibration", cal.to_json("c"))
+    q, sc = cal.quality["height"], cal.quality["gps_to_visual_speed"]
+    assert cal.method["height_source"] == "scale_check" and q["source"] == "scale_check" and q["road_edge"] is False
+    assert sc["agrees"] is True and sc["median"] == pytest.approx(1 / 1.06, abs=0.02)
+    assert cal.camera_height == pytest.approx(q["prior_height"] * q["gps_to_visual_speed"], rel=1e-3)
+    assert abs(cal.camera_height / true_h - 1) < 0.02 < abs(prior.camera_height / true_h - 1)
+    assert cal.residuals["lane_width_m"] == pytest.approx(lane_width(clip), rel=0.02)
+    far = calibrate(clip.video, config=replace(base, lane_width=1.3 * lane_width(clip)), **inputs)
+    assert far.quality["gps_to_visual_speed"]["agrees"] is False
+    assert far.method["height_source"] == "lane_width" and "height" not in far.quality
+
+
+def test_the_scale_check_height_needs_a_consistent_plausible_ratio_and_not_no_motion_height():
+    """The ratio gives the height only when it agrees, is consistent over the pairs and puts the
+    height in the plausible range; --no-motion-height (the prior only) leaves it out."""
+    import argparse
+    from dataclasses import replace
+
+    from bddmap.calibration.config import CalibrationConfig
+    from bddmap.calibration.stage import ROAD_EDGE_MAX_RATIO_SPREAD, _scale_check_height
+    from bddmap.commands.common import camera_config
+    from bddmap.core.products import Calibration
+
+    cfg = CalibrationConfig()
+    cal = Calibration(width=640, height_px=360, focal=350.0, yaw=0.0, pitch=0.05, roll=0.0, camera_height=1.5,
+                      residuals={"lane_width_m": 3.6}, method={"height_source": "lane_width"})
+    ok = {"median": 0.95, "iqr": 0.05, "agrees": True, "pairs": 30}
+    got = _scale_check_height(cal, ok, 1.5, cfg)
+    assert got.camera_height == pytest.approx(1.425) and got.residuals["lane_width_m"] == pytest.approx(3.42)
+    assert got.method["height_source"] == "scale_check" and got.quality["height"]["road_edge"] is False
+    for bad in ({**ok, "agrees": False}, {**ok, "iqr": 2 * ROAD_EDGE_MAX_RATIO_SPREAD * 0.95}, {**ok, "iqr": None},
+                {**ok, "median": None}):
+        assert _scale_check_height(cal, bad, 1.5, cfg) is cal
+    high = replace(cal, camera_height=2.45)
+    assert cfg.max_height == 2.5 and _scale_check_height(high, {**ok, "median": 1.05}, 2.45, cfg) is high  # 2.57 m
+    assert _scale_check_height(high, {**ok, "median": 1.02}, 2.45, cfg).camera_height == pytest.approx(2.499)
+    args = argparse.Namespace(focal=None, lane_width=3.6, height=None, no_motion_height=False, strict=False)
+    assert camera_config(args).height_from_scale_check
+    assert not camera_config(argparse.Namespace(**{**vars(args), "no_motion_height": True})).height_from_scale_check

@@ -26,6 +26,7 @@ class CalibrationConfig:
     height: float | None = None  # camera height (m) given by the user (then lane_width is not used)
     motion: MotionHeightConfig = field(default_factory=MotionHeightConfig)  # camera height from motion (step 7)
     scale_check: OdometryConfig = field(default_factory=OdometryConfig)  # GPS against visual ground speed (step 9)
+    height_from_scale_check: bool = True  # ... whose ratio then gives the height where the motion gave none (if it agrees)
     strict: bool = False  # [scale_disagreement] reject a clip whose scale check disagrees (else a warning)
     # candidates
     min_speed_mps: float = 3.0  # the car moves (trajectory speed)

@@ -65,6 +65,10 @@ recorded here, the output in ``data_spec/schemas/calibration.schema.json``):
    alone is off by several percent, and every map with it.  Where most key frames pair a
    painted line with the road's edge, that width is no lane's: the scale check (step 9)
    then gives the height (``_road_edge_height``) and its range is checked after it.
+   Where the lane is painted and the prior's height stays, the scale check's ratio gives
+   the height too when it agrees with the prior (``_scale_check_height``,
+   ``height_from_scale_check``): that height agrees with the GPS, so the map's frames
+   agree with one another.
 8. **Reject** (``RejectedClip``, reasons in ``data_spec/rejections.md``):
    ``no_key_frames``, ``calibration_disagreement``, ``implausible_extrinsic``.
 9. **Scale check** (:mod:`bddmap.calibration.odometry`, ``scale_check``; ``docs/calibration.md``):
@@ -196,8 +200,9 @@ def _auto_focal(args, rest, cfg: CalibrationConfig) -> Calibration:
     gives f = f0 r.  Repeated from there (the pitch moves a little with f) until r is within 1 %,
     at most ``focal_rounds`` times; f stays within ``focal_range`` (px at 1280 width).  Without
     what it needs (a trajectory, decoded frames) or when a round finds no ratio, the last focal
-    length that had one (else the default) is kept, and the record says why."""
-    plain = replace(cfg, focal_auto=False)
+    length that had one (else the default) is kept, and the record says why.  The ratio is spent on
+    the focal length, so it does not give the height here (``height_from_scale_check`` off)."""
+    plain = replace(cfg, focal_auto=False, height_from_scale_check=False)
     video, size, trajectory = args
     W = int(size[0]) if size is not None else int(probe(video).width)
     rec = {"rounds": [], "range_px": [round(v * W / 1280.0, 1) for v in cfg.focal_range], "estimated": False,
@@ -506,6 +511,8 @@ def _check_scale(cal: Calibration, sampler, read: _Candidates, trajectory, cfg: 
                "why": "the ego lane is bounded by a road edge: its width is no lane's (give --height to check)",
                "frames_decoded": rec["frames_decoded"], "seconds": rec["seconds"]}
         cal = _road_edge_height(cal, measured, h_ref, rec, read, trajectory, cfg)
+    elif source == "lane_width" and cfg.height_from_scale_check and cal.method.get("height_source") == "lane_width":
+        cal = _scale_check_height(cal, rec, h_ref, cfg)
     lag["applied_s"] = float(trajectory.report.get("gps_lag_s", 0.0))  # the --gps-lag the trajectory was built with
     cal = replace(cal, quality={**cal.quality, "gps_to_visual_speed": rec, "gps_lag": lag})
     if cfg.strict and rec["agrees"] is False:
@@ -522,6 +529,29 @@ def _check_scale(cal: Calibration, sampler, read: _Candidates, trajectory, cfg: 
 ROAD_EDGE_MAX_RATIO_SPREAD = 0.15
 #: ... and the line-to-edge width it then implies is that of one or two lanes (m)
 ROAD_EDGE_WIDTH_M = (2.0, 8.0)
+
+
+def _scale_check_height(cal: Calibration, rec: dict, h_ref: float, cfg: CalibrationConfig) -> Calibration:
+    """Where the height from motion was not clear and the lane-width prior's height ``h_ref`` stayed,
+    the scale check measured the road's speed at it: its GPS / visual ratio r gives the height at
+    which the camera sees the road move as fast as the GPS says, ``r h_ref`` (the visual speed grows
+    with the height), when r agrees with the prior (``agrees``: within ``max_ratio_error``) and is
+    consistent over the pairs (IQR at most ``ROAD_EDGE_MAX_RATIO_SPREAD`` x r).  The lanes' own
+    widths (3.0-3.7 m) put the prior several percent off; a height that agrees with the GPS makes
+    every frame of the map agree with its neighbours (a frame drawn with a height 9 % high puts the
+    ground 18 m ahead 1.6 m farther than the frame that passes over it).  A ratio that disagrees keeps
+    the prior, and its warning says so; so does a height it would put outside the plausible range."""
+    r, iqr = rec.get("median"), rec.get("iqr")
+    if r is None or iqr is None or rec.get("agrees") is not True or iqr > ROAD_EDGE_MAX_RATIO_SPREAD * r:
+        return cal
+    h = h_ref * float(r)
+    if not cfg.min_height <= h <= cfg.max_height:
+        return cal
+    res = {**cal.residuals, "lane_width_m": round(float(cal.residuals["lane_width_m"]) * h / float(cal.camera_height), 4)}
+    height = {"source": "scale_check", "road_edge": False, "gps_to_visual_speed": round(float(r), 4), "iqr": iqr,
+              "pairs": rec.get("pairs"), "prior_height": round(h_ref, 4)}
+    return replace(cal, camera_height=h, residuals=res, method={**cal.method, "height_source": "scale_check"},
+                   quality={**cal.quality, "height": height})
 
 
 def _road_edge_height(cal: Calibration, measured: dict, h_ref: float, rec: dict, read: _Candidates, trajectory,

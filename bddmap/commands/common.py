@@ -36,7 +36,8 @@ def add_camera_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=bounded_float(c.min_height, c.max_height, "m"), metavar="M",
                    help="camera height above the ground, if known (overrides --lane-width and the height from motion)")
     p.add_argument("--no-motion-height", action="store_true",
-                   help="take the height from the lane-width prior only, not from the road's motion against the GPS speed")
+                   help="take the height from the lane-width prior only, not from the road's motion against the GPS "
+                        "speed nor from the scale check (except on a lane bounded by a road edge)")
     p.add_argument("--strict", action="store_true",
                    help=f"reject a clip whose GPS speed and the road speed the camera sees differ by more than "
                         f"{100 * c.scale_check.max_ratio_error:g} %% (scale_disagreement) instead of warning")
@@ -110,6 +111,7 @@ def camera_config(args, base=None):
     auto = args.focal == "auto"
     return replace(base, focal=None if auto else args.focal, focal_auto=auto, lane_width=args.lane_width, height=args.height,
                    motion=replace(base.motion, enabled=not args.no_motion_height),
+                   height_from_scale_check=base.height_from_scale_check and not args.no_motion_height,
                    strict=bool(getattr(args, "strict", False))).check()
 
 
