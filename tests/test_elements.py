@@ -742,6 +742,28 @@ def test_a_crossing_whose_stripes_smear_together_is_found_at_a_stricter_cut():
     assert ElementsConfig.from_json({**cfg.to_json(), "crossing_paint_ratios": [0.6, 0.7]}) == cfg
 
 
+def test_crossings_side_by_side_are_one_and_those_along_the_road_stay_two():
+    """A crossing across a road (stripes along y, 3 m long) found in two pieces with 1.5 m of
+    worn stripes between them is one; the crossing 15 m up the road, the one of a side road
+    (stripes along x) and a piece 4 m off are not merged with it."""
+    from shapely.geometry import box
+
+    from bddmap.elements.crossings import merge_pieces_of_one
+
+    along_y, along_x = np.array([0.0, 1.0]), np.array([1.0, 0.0])
+    left, right = box(-4.0, -1.5, -1.0, 1.5), box(0.5, -1.4, 4.0, 1.6)
+    out = merge_pieces_of_one([(left, along_y), (right, along_y)], 2.5)
+    assert len(out) == 1
+    assert np.allclose(out[0][0].bounds, (-4.0, -1.5, 4.0, 1.6), atol=1e-9)
+    up_the_road, side_road, far = box(-4.0, 13.5, 4.0, 16.5), box(6.0, 3.0, 9.0, 10.0), box(8.0, -1.5, 11.0, 1.5)
+    out = merge_pieces_of_one([(left, along_y), (up_the_road, along_y), (side_road, along_x), (right, along_y),
+                               (far, along_y)], 2.5)
+    assert len(out) == 4 and sum(p.area > 22 for p, _ in out) == 2  # the merged one and the one up the road
+    assert len(merge_pieces_of_one([(left, along_y), (right, along_y)], 0.0)) == 2  # 0: off
+    with pytest.raises(BddmapError, match="crossing_merge_gap"):
+        ElementsConfig(crossing_merge_gap=-1.0).check()
+
+
 def test_line_ends_meet_the_edge_of_what_the_map_shows(truth_clip):
     """The straight clip's lines run through the whole map: their ends lie where the pixel map
     stops showing the ground (its written pixels, 1 m in); a copy 2 m short of that is carried on

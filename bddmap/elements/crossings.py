@@ -124,13 +124,14 @@ def crossings_at_ratios(pieces: list[dict], pieces_at, cfg, d: dict | None = Non
     third of the smaller; the pieces at
     ``paint_ratio`` inside a kept crossing (half their centre line within 0.3 m of it) are its
     pieces (not dividers).  The stricter cuts are looked at only where the first has a wide piece."""
-    kept = [poly for poly, _ in _crossing_groups(pieces, cfg, d, g)]
+    kept = [(poly, v) for poly, _, v in _crossing_groups(pieces, cfg, d, g)]
     if cfg.crossing_paint_ratios and any(p["width"] >= cfg.stripe_min_width for p in pieces):
         for ratio in cfg.crossing_paint_ratios:
             found = _crossing_groups(pieces_at(ratio), cfg, d, g)
-            for poly, _ in sorted(found, key=lambda f: (-len(f[1]), -f[0].area)):
-                if all(poly.intersection(k).area <= min(poly.area, k.area) / 3.0 for k in kept):
-                    kept.append(poly)
+            for poly, _, v in sorted(found, key=lambda f: (-len(f[1]), -f[0].area)):
+                if all(poly.intersection(k).area <= min(poly.area, k.area) / 3.0 for k, _ in kept):
+                    kept.append((poly, v))
+    kept = [poly for poly, _ in merge_pieces_of_one(kept, cfg.crossing_merge_gap, d, g)]
     used = set()
     if kept:
         zone = shapely.union_all([k.buffer(0.3) for k in kept])
@@ -141,8 +142,60 @@ def crossings_at_ratios(pieces: list[dict], pieces_at, cfg, d: dict | None = Non
     return kept, used
 
 
-def _crossing_groups(pieces: list[dict], cfg, d: dict | None = None, g=None) -> list[tuple[Polygon, list[int]]]:
-    """(crossing rectangle, the indices of its stripes) of every group of parallel wide stripes."""
+def _frame(v: np.ndarray, polys) -> tuple[np.ndarray, np.ndarray, list[tuple[float, float, float, float]]]:
+    """(u, v, per polygon its extent (a0, a1, b0, b1) across (u) and along (v) the stripes)."""
+    v = v / max(np.hypot(*v), 1e-9)
+    u = np.array([-v[1], v[0]])
+    ext = []
+    for p in polys:
+        xy = np.asarray(p.exterior.coords)[:-1]
+        su, sv = xy @ u, xy @ v
+        ext.append((su.min(), su.max(), sv.min(), sv.max()))
+    return u, v, ext
+
+
+def merge_pieces_of_one(crossings: list[tuple[Polygon, np.ndarray]], max_gap: float, d: dict | None = None, g=None
+                        ) -> list[tuple[Polygon, np.ndarray]]:
+    """Crossings (rectangle, the stripes' direction) that are pieces of one, made one: stripes
+    parallel (within 15 deg), the two spans along the stripes overlapping by half the shorter,
+    and at most ``max_gap`` m between them across the stripes (a stretch of stripes worn, under a
+    car or found at another paint cut).  The union's rectangle in the stripes' frame, its sides
+    refined again (:func:`refine_crossing`).  Two crossings of one junction lie along the road from
+    each other, not side by side, so they stay apart.  ``max_gap`` 0: none merged."""
+    out = list(crossings)
+    if max_gap <= 0:
+        return out
+    cos_tol = math.cos(math.radians(15.0))
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                (pi, vi), (pj, vj) = out[i], out[j]
+                if abs(float(vi @ vj)) / max(np.hypot(*vi) * np.hypot(*vj), 1e-12) < cos_tol:
+                    continue
+                v = vi + (vj if float(vi @ vj) >= 0 else -vj)
+                u, v, ((a0, a1, b0, b1), (c0, c1, e0, e1)) = _frame(v, (pi, pj))
+                overlap_along = min(b1, e1) - max(b0, e0)
+                gap_across = max(a0, c0) - min(a1, c1)
+                if overlap_along < 0.5 * min(b1 - b0, e1 - e0) or gap_across > max_gap:
+                    continue
+                A0, A1, B0, B1 = min(a0, c0), max(a1, c1), min(b0, e0), max(b1, e1)
+                poly = Polygon([A * u + B * v for A, B in ((A0, B0), (A1, B0), (A1, B1), (A0, B1))])
+                if d is not None:
+                    poly = refine_crossing(poly, v, d, g)
+                out[i] = (poly, v)
+                del out[j]
+                merged = True
+                break
+            if merged:
+                break
+    return out
+
+
+def _crossing_groups(pieces: list[dict], cfg, d: dict | None = None, g=None) -> list[tuple[Polygon, list[int], np.ndarray]]:
+    """(crossing rectangle, the indices of its stripes, their mean direction) of every group of
+    parallel wide stripes."""
     cand = [i for i, p in enumerate(pieces) if p["width"] >= cfg.stripe_min_width and 1.2 <= p["length"] <= 5.0]
     if len(cand) < cfg.min_stripes:
         return []
@@ -171,10 +224,11 @@ def _crossing_groups(pieces: list[dict], cfg, d: dict | None = None, g=None) -> 
         rect = cv2.minAreaRect(pts.astype(np.float32))
         box = cv2.boxPoints(rect).astype(float)
         poly = Polygon(box)
+        dirs = np.array([info[i][1] for i in members])
+        dirs *= np.where(dirs @ dirs[0] < 0, -1.0, 1.0)[:, None]  # one sense
+        along = dirs.mean(axis=0)
         if d is not None and poly.is_valid:
-            dirs = np.array([info[i][1] for i in members])
-            dirs *= np.where(dirs @ dirs[0] < 0, -1.0, 1.0)[:, None]  # one sense
-            poly = refine_crossing(poly, dirs.mean(axis=0), d, g)
+            poly = refine_crossing(poly, along, d, g)
         if poly.is_valid and poly.area > 1.0:
-            found.append((poly, members))
+            found.append((poly, members, along))
     return found

@@ -110,6 +110,7 @@ class ElementsConfig:
     stripe_min_width: float = 0.3  # m: paint pieces at least this wide are crossing stripes
     min_stripes: int = 3  # a crossing has at least this many stripes
     crossing_paint_ratios: tuple[float, ...] = (0.6, 0.7)  # stricter paint cuts also searched for crossings (smeared stripes)
+    crossing_merge_gap: float = 2.5  # m: crossings side by side, their stripes parallel and this close across them, are one
     extend_to_map: bool = True  # ends carried on to the edge of what pixelmap.png shows (when there is one)
     # ---- output
     vertex_spacing: float = 1.5  # m between vertices of the output polylines
@@ -136,6 +137,8 @@ class ElementsConfig:
         if not all(self.paint_ratio < r <= 1 for r in self.crossing_paint_ratios):
             raise BddmapError("invalid elements config: crossing_paint_ratios must be above paint_ratio and at most 1 "
                               "(set them too when raising paint_ratio; () for none)")
+        if not self.crossing_merge_gap >= 0:
+            raise BddmapError("invalid elements config: crossing_merge_gap must be 0 (off) or more (m)")
         if self.edge_reach and (self.edge_reach < 0.1 or self.edge_window <= 0 or self.edge_smoothness < 0):
             raise BddmapError("invalid elements config: edge_reach must be 0 (off) or at least 0.1 m, edge_window "
                               "positive and edge_smoothness not negative")
