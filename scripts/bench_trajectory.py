@@ -9,6 +9,15 @@ RMSE while moving faster than 4 m/s (targets: below raw GPS; <= 2 deg).
 
     .venv/bin/python scripts/bench_trajectory.py [--seeds 30] [--quirks]
 
+``--stops``: the heading the trajectory holds while the car stands (``hold_chord_m``: the path's
+last 10 m before the stop; before the first motion, its first 10 m) against the velocity's
+direction at the last moving frame (``hold_chord_m`` 0, as before), on drives that stop (seeds
+``--seed`` ... ``--seed`` + ``--seeds`` - 1, the four scenarios in turn): per stop (and per
+standing start) of at least 15 frames the |mean yaw error| over its frames.  The frames standing
+still draw the ground ahead of them again and again, so this error lies on the map.
+
+    .venv/bin/python scripts/bench_trajectory.py --stops --seed 300 --seeds 24
+
 ``--vision``: GPS + vision (issue 28, item 7) against GPS alone, on rendered clips.  For
 ``--clips`` synthetic clips (seeds ``--seed``..., the scenarios in turn) the whole pipeline
 runs with the GPS (``process_clip``); the clip folder is then copied twice and the pixel-map
@@ -54,6 +63,7 @@ from bddmap.pixelmap import stage as pixelmap
 from bddmap.pixelmap.quality import marking_alignment
 from bddmap.core.geometry import wrap_angle
 from bddmap.ingest.info import read_info
+from bddmap.trajectory.config import TrajectoryConfig
 from bddmap.trajectory.stage import compute_trajectory
 from bddmap.synth import SCENARIOS
 from bddmap.synth.options import add_synth_options, cached_clip
@@ -65,12 +75,15 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=30)
     ap.add_argument("--quirks", action="store_true", help="repeated fixes and stops (real-phone quirks)")
     ap.add_argument("--vision", action="store_true", help="GPS + vision against GPS alone on rendered clips (see above)")
+    ap.add_argument("--stops", action="store_true", help="the heading held while stopped, chord against velocity (see above)")
     add_synth_options(ap, size="640x360", duration=20.0, seed=100, clips=12)
     add_cache_and_json(ap)
     args = ap.parse_args(argv)
     print_load("bench_trajectory")
     if args.vision:
         return vision(args)
+    if args.stops:
+        return stops(args)
     tmp = Path(tempfile.mkdtemp(prefix="bench_traj_"))
     rows, rejected = [], {}
     for scen in ("straight", "curve", "mixed"):
@@ -98,6 +111,58 @@ def main(argv=None) -> int:
     print(f"position RMSE (mean) {a[:, 0].mean():.2f} m vs raw GPS {a[:, 1].mean():.2f} m; "
           f"better than raw on {int((a[:, 0] < a[:, 1]).sum())} of {len(a)}")
     print(f"yaw RMSE above 4 m/s: mean {np.nanmean(a[:, 2]):.2f} deg, max {np.nanmax(a[:, 2]):.2f} deg (target <= 2)")
+    return 0
+
+
+# --------------------------------------------------------------------------- --stops
+def _standing(moving: np.ndarray, min_frames: int = 15) -> list[slice]:
+    """The runs of frames standing after the first motion, and the standing start, of at least ``min_frames``."""
+    first = int(np.flatnonzero(moving)[0])
+    out, i = [], first
+    while i < len(moving):
+        if moving[i]:
+            i += 1
+            continue
+        j = i + int(np.argmax(moving[i:])) if moving[i:].any() else len(moving)
+        if j - i >= min_frames:
+            out.append(slice(i, j))
+        i = j
+    return out + ([slice(0, first)] if first >= min_frames else [])
+
+
+def stops(args) -> int:
+    tmp = Path(tempfile.mkdtemp(prefix="bench_traj_"))
+    rows, rejected = [], {}
+    for k in range(args.seeds):
+        seed, scen = args.seed + k, synth.SCENARIOS[k % len(synth.SCENARIOS)]
+        p = synth.plan(synth.SynthConfig(seed=seed, scenario=scen, duration=args.duration, stops=True))
+        info = tmp / "info.json"
+        info.write_text(json.dumps(p.info()))
+        _, _, yaw_true = p.to_truth.poses(*p.poses_internal.T)
+        try:
+            t0, t1 = (compute_trajectory(read_info(info), synth.FPS, p.n_frames, TrajectoryConfig(hold_chord_m=h))
+                      for h in (0.0, TrajectoryConfig().hold_chord_m))
+        except RejectedClip as e:
+            rejected[e.reason] = rejected.get(e.reason, 0) + 1
+            continue
+        if not np.asarray(t1.moving).any():
+            continue
+        for sl in _standing(np.asarray(t1.moving, bool)):
+            e0, e1 = (abs(float(np.degrees(np.angle(np.exp(1j * (t.yaw[sl] - yaw_true[sl]))).mean()))) for t in (t0, t1))
+            rows.append((scen, seed, sl.stop - sl.start, "start" if sl.start == 0 else "stop", e0, e1))
+    print(f"{'scenario':12s} {'seed':>4s} {'frames':>6s} {'':5s} {'velocity deg':>12s} {'chord deg':>9s}")
+    for r in rows:
+        print(f"{r[0]:12s} {r[1]:4d} {r[2]:6d} {r[3]:5s} {r[4]:12.2f} {r[5]:9.2f}")
+    a = np.array([r[4:] for r in rows])
+    print(f"\n{len(rows)} stops and standing starts on {args.seeds} drives (seeds {args.seed}-{args.seed + args.seeds - 1}), "
+          f"rejected: {rejected or 'none'}")
+    if len(a):
+        for name, col in (("velocity at the last moving frame", 0), (f"chord of {TrajectoryConfig().hold_chord_m:g} m", 1)):
+            print(f"|yaw error| held, {name}: median {np.median(a[:, col]):.2f} deg, mean {a[:, col].mean():.2f}, "
+                  f"max {a[:, col].max():.2f}")
+        print(f"chord better on {int((a[:, 1] < a[:, 0]).sum())} of {len(a)}")
+    if args.json:
+        args.json.write_text(json.dumps({"rows": rows, "rejected": rejected}, indent=1))
     return 0
 
 

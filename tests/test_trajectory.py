@@ -76,6 +76,31 @@ def test_stopped_at_start_takes_first_heading_and_holds_while_stopped(tmp_path):
     assert np.ptp(t.x[stopped]) < 0.1 and np.ptp(t.y[stopped]) < 0.1  # no creeping while stopped
 
 
+def test_a_stop_holds_the_heading_of_the_path_before_it_not_of_the_last_velocity():
+    """A car driving east, its velocity 5 deg off at the last moving frame (a slow car's noisy
+    direction), then standing: the frames of the stop take the direction of the last 10 m of
+    path (east), the frames before it started that of its first 10 m; without the chord, or on
+    a path too short for half of it, the velocity's."""
+    from bddmap.trajectory.smooth import yaw_from_velocity
+
+    n = 60
+    moving = np.zeros(n, bool)
+    moving[10:40] = True  # standing 0-9, driving 10-39, stopped 40-59
+    x = np.clip(np.arange(n) - 10.0, 0.0, 29.0)  # 1 m per frame while moving
+    xy = np.c_[x, np.zeros(n)]
+    off = np.radians(5.0)
+    v = np.tile([1.0, 0.0], (n, 1))
+    v[39] = [np.cos(off), np.sin(off)]  # the last moving frame's direction, 5 deg off
+    v[10] = [np.cos(-off), np.sin(-off)]  # ... and the first's, -5 deg
+    plain = yaw_from_velocity(v, moving, 0.0)
+    assert np.allclose(plain[40:], off) and np.allclose(plain[:10], -off)
+    chord = yaw_from_velocity(v, moving, 0.0, xy, 10.0)
+    assert np.allclose(chord[40:], 0.0) and np.allclose(chord[:10], 0.0) and np.allclose(chord[10:40], plain[10:40])
+    short = yaw_from_velocity(v, moving, 0.0, xy, 70.0)  # a 70 m chord: the 29 m path is under half of it
+    assert np.allclose(short, plain)
+    assert np.allclose(yaw_from_velocity(v, np.zeros(n, bool), 0.3, xy, 10.0), 0.3)  # never moving: the fallback
+
+
 def test_timestamp_repairs(tmp_path):
     locs = drive()
     locs.insert(5, dict(locs[4]))  # exact duplicate

@@ -163,13 +163,41 @@ def hermite(t: np.ndarray, p: np.ndarray, m: np.ndarray, t_out: np.ndarray) -> t
     return pos, vel
 
 
-def yaw_from_velocity(v: np.ndarray, moving: np.ndarray, fallback: float) -> np.ndarray:
+def yaw_from_velocity(v: np.ndarray, moving: np.ndarray, fallback: float, xy: np.ndarray | None = None,
+                      hold_chord_m: float = 0.0) -> np.ndarray:
     """Velocity direction where moving; held while stopped; leading frames take the
-    first moving heading; ``fallback`` when never moving."""
+    first moving heading; ``fallback`` when never moving.
+
+    With ``xy`` (the frames' positions) and ``hold_chord_m`` > 0, the heading held over a stop is
+    the direction of the path's last ``hold_chord_m`` metres before it (and the leading frames'
+    that of its first metres after the start), not the velocity's at the last moving frame: a
+    slowing car's velocity direction is poorly known (the phone's course is not used below 2 m/s
+    and the positions wander by about a metre), while the frames standing still draw the ground
+    ahead of the stop again and again with it.  Where the path is shorter than half the chord,
+    the velocity's direction stays."""
     n = v.shape[0]
     if not moving.any():
         return np.full(n, fallback)
     idx = np.where(moving, np.arange(n), -1)
     idx = np.maximum.accumulate(idx)
     idx[idx < 0] = np.flatnonzero(moving)[0]
-    return np.arctan2(v[idx, 1], v[idx, 0])
+    yaw = np.arctan2(v[idx, 1], v[idx, 0])
+    if xy is None or not hold_chord_m > 0:
+        return yaw
+    xy = np.asarray(xy, float)
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    first = int(np.flatnonzero(moving)[0])
+    held = ~moving
+    held[:first] = False
+    starts = np.flatnonzero(held & ~np.r_[False, held[:-1]])  # the first frame of each stop
+    for a in starts:
+        last = a - 1  # the last moving frame before it
+        b = a + int(np.argmax(~held[a:])) if (~held[a:]).any() else n
+        k = int(np.searchsorted(s, s[last] - hold_chord_m))
+        if s[last] - s[k] >= 0.5 * hold_chord_m:
+            yaw[a:b] = np.arctan2(xy[last, 1] - xy[k, 1], xy[last, 0] - xy[k, 0])
+    if first > 0:
+        k = min(int(np.searchsorted(s, s[first] + hold_chord_m)), n - 1)
+        if s[k] - s[first] >= 0.5 * hold_chord_m:
+            yaw[:first] = np.arctan2(xy[k, 1] - xy[first, 1], xy[k, 0] - xy[first, 0])
+    return yaw

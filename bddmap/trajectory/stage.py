@@ -37,8 +37,10 @@ Method (decisions recorded here and in ``data_spec/rejections.md``):
    Hermite interpolant of the smoothed positions and velocities, which gives
    every frame (``t = i / fps`` after ``startTime``) a position and a velocity.
 4. **Yaw** (``smooth.yaw_from_velocity``) is the direction of the smoothed velocity where the smoothed speed
-   exceeds ``moving_speed_mps``; it is held while stopped, and frames before the
-   first motion take the first moving heading.  (Reversing is not modelled.)
+   exceeds ``moving_speed_mps``; while stopped it is held at the direction of the path's last
+   ``hold_chord_m`` (10 m) before the stop, and frames before the first motion take that of its
+   first 10 m (a slowing car's velocity direction is poorly known, and the frames standing still
+   draw the ground ahead again and again with it).  (Reversing is not modelled.)
 5. **Validate** (the report in ``trajectory.json``) and reject the clip with a
    reason code when it cannot be mapped (``data_spec/rejections.md``).
 
@@ -254,7 +256,7 @@ def _smooth_track(fw: CleanFixes, tf: np.ndarray, origin: GeoOrigin, t_frames: n
     moving = speed > cfg.moving_speed_mps
     fallback_course = fw.course[np.isfinite(fw.course)]
     fallback = float(yaw_from_course(fallback_course[0])) if fallback_course.size else 0.0
-    yaw = wrap_angle(yaw_from_velocity(vel, moving, fallback))
+    yaw = wrap_angle(yaw_from_velocity(vel, moving, fallback, pos, cfg.hold_chord_m))
     return _Track(fw=fw, tf=tf, xy=xy, acc=acc, use_pos=use_pos, fit=sm, pos=pos, vel=vel, speed=speed,
                   moving=moving, yaw=yaw)
 
