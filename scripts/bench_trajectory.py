@@ -12,7 +12,7 @@ RMSE while moving faster than 4 m/s (targets: below raw GPS; <= 2 deg).
 ``--stops``: the heading the trajectory holds while the car stands (``hold_chord_m``: the path's
 last 10 m before the stop; before the first motion, its first 10 m) against the velocity's
 direction at the last moving frame (``hold_chord_m`` 0, as before), on drives that stop (seeds
-``--seed`` ... ``--seed`` + ``--seeds`` - 1, the four scenarios in turn): per stop (and per
+``--seed`` ... ``--seed`` + ``--seeds`` - 1, scenario by seed modulo 4; ``--quirks`` does not apply): per stop (and per
 standing start) of at least 15 frames the |mean yaw error| over its frames.  The frames standing
 still draw the ground ahead of them again and again, so this error lies on the map.
 
@@ -134,7 +134,8 @@ def stops(args) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench_traj_"))
     rows, rejected = [], {}
     for k in range(args.seeds):
-        seed, scen = args.seed + k, synth.SCENARIOS[k % len(synth.SCENARIOS)]
+        seed = args.seed + k
+        scen = synth.SCENARIOS[seed % len(synth.SCENARIOS)]  # a seed's drive whatever --seed starts at
         p = synth.plan(synth.SynthConfig(seed=seed, scenario=scen, duration=args.duration, stops=True))
         info = tmp / "info.json"
         info.write_text(json.dumps(p.info()))

@@ -101,6 +101,30 @@ def test_a_stop_holds_the_heading_of_the_path_before_it_not_of_the_last_velocity
     assert np.allclose(yaw_from_velocity(v, np.zeros(n, bool), 0.3, xy, 10.0), 0.3)  # never moving: the fallback
 
 
+def test_a_stop_just_after_a_tight_turn_keeps_the_velocity_heading():
+    """A 90 deg turn of 12 m radius, then a stop: a 10 m chord would lag the heading by some 24 deg,
+    so where the path turns by more than hold_max_turn_deg over the chord the velocity's stays; a
+    car that crept backwards (path length but no net displacement) keeps it too."""
+    from bddmap.trajectory.smooth import yaw_from_velocity
+
+    R, n = 12.0, 80
+    th = np.linspace(-np.pi / 2, 0.0, 40)  # the quarter circle, heading from 0 to 90 deg
+    xy = np.vstack([np.c_[np.linspace(-30.0, 0.0, 30), np.full(30, -R)],  # straight east ...
+                    np.c_[R * np.cos(th), R * np.sin(th)],  # ... then turning left ...
+                    np.tile([R, 0.0], (n - 70, 1))])  # ... then standing
+    moving = np.r_[np.ones(70, bool), np.zeros(n - 70, bool)]
+    v = np.gradient(xy, axis=0)
+    v[70:] = 0.0
+    yaw = yaw_from_velocity(v, moving, 0.0, xy, 10.0, 8.0)
+    assert abs(np.degrees(yaw[75]) - 90.0) < 3.0  # the velocity's heading, not the chord's ~66 deg
+    assert abs(np.degrees(yaw_from_velocity(v, moving, 0.0, xy, 10.0, 90.0)[75]) - 90.0) > 15.0  # ungated: the lag
+    back = np.r_[np.arange(0.0, 6.0), np.arange(6.0, 0.0, -1.0), np.zeros(8)]  # 6 m on, 6 m back: 12 m of path
+    mv = np.r_[np.ones(12, bool), np.zeros(8, bool)]
+    vel = np.c_[np.gradient(back), np.full(20, 0.1)]  # the last velocity points west, a little north
+    got = yaw_from_velocity(vel, mv, 0.0, np.c_[back, np.zeros(20)], 10.0)
+    assert np.allclose(got[12:], np.arctan2(vel[11, 1], vel[11, 0]))
+
+
 def test_timestamp_repairs(tmp_path):
     locs = drive()
     locs.insert(5, dict(locs[4]))  # exact duplicate

@@ -37,7 +37,8 @@ class TrajectoryConfig:
     sigma_stopped_mps: float = 0.1  # noise of the zero-velocity measurement
     outlier_gate: float = 13.8  # chi-square (2 dof, 99.9 %) beyond which a position fix is down-weighted
     moving_speed_mps: float = 1.0  # smoothed speed above this = moving: yaw from the velocity; else yaw held ...
-    hold_chord_m: float = 10.0  # ... at the direction of the path's last this many metres before the stop (0: the velocity's)
+    hold_chord_m: float = 10.0  # ... at the direction of the path's last this many metres before the stop (0: the velocity's) ...
+    hold_max_turn_deg: float = 8.0  # ... unless the path turns more than this over them (then the velocity's)
 
     def to_json(self) -> dict:
         return asdict(self)

@@ -163,18 +163,46 @@ def hermite(t: np.ndarray, p: np.ndarray, m: np.ndarray, t_out: np.ndarray) -> t
     return pos, vel
 
 
+def _chord(xy: np.ndarray, s: np.ndarray, end: int, length: float, back: bool, max_turn: float) -> float | None:
+    """The direction of the path's ``length`` metres before (``back``) or after frame ``end``;
+    None when the path there is shorter than half of it (also as the crow flies: a car that
+    reversed), or when it turns by more than ``max_turn`` rad over that length (the previous or
+    next ``length`` metres against these: on a tight turn a chord lags the heading by half of it)."""
+    def direction(a: int, b: int) -> float | None:
+        d = xy[b] - xy[a]
+        return float(np.arctan2(d[1], d[0])) if np.hypot(*d) >= 0.5 * length else None
+
+    n = len(s)
+    if back:
+        k = int(np.searchsorted(s, s[end] - length))
+        c = direction(k, end) if s[end] - s[k] >= 0.5 * length else None
+        k0 = int(np.searchsorted(s, s[k] - length))
+        other = direction(k0, k) if c is not None and s[k] - s[k0] >= 0.5 * length else None
+    else:
+        k = min(int(np.searchsorted(s, s[end] + length)), n - 1)
+        c = direction(end, k) if s[k] - s[end] >= 0.5 * length else None
+        k1 = min(int(np.searchsorted(s, s[k] + length)), n - 1)
+        other = direction(k, k1) if c is not None and s[k1] - s[k] >= 0.5 * length else None
+    if c is not None and other is not None and abs(float(np.angle(np.exp(1j * (c - other))))) > max_turn:
+        return None
+    return c
+
+
 def yaw_from_velocity(v: np.ndarray, moving: np.ndarray, fallback: float, xy: np.ndarray | None = None,
-                      hold_chord_m: float = 0.0) -> np.ndarray:
+                      hold_chord_m: float = 0.0, hold_max_turn_deg: float = 8.0) -> np.ndarray:
     """Velocity direction where moving; held while stopped; leading frames take the
     first moving heading; ``fallback`` when never moving.
 
-    With ``xy`` (the frames' positions) and ``hold_chord_m`` > 0, the heading held over a stop is
-    the direction of the path's last ``hold_chord_m`` metres before it (and the leading frames'
-    that of its first metres after the start), not the velocity's at the last moving frame: a
-    slowing car's velocity direction is poorly known (the phone's course is not used below 2 m/s
+    With ``xy`` (the frames' positions, finite) and ``hold_chord_m`` > 0, the heading held over a
+    stop is the direction of the path's last ``hold_chord_m`` metres before it (and the leading
+    frames' that of its first metres after the start), not the velocity's at the last moving frame:
+    a slowing car's velocity direction is poorly known (the phone's course is not used below 2 m/s
     and the positions wander by about a metre), while the frames standing still draw the ground
-    ahead of the stop again and again with it.  Where the path is shorter than half the chord,
-    the velocity's direction stays."""
+    ahead of the stop again and again with it.  A stop whose path before it is too short takes the
+    path after it (a standing car that crept).  Where the path turns by more than
+    ``hold_max_turn_deg`` over the chord (a stop just after a turn: the chord would lag the heading
+    by half the turn), or is shorter than half the chord, the velocity's direction stays.  The held
+    yaw may step at the stop's first frame by the velocity's error."""
     n = v.shape[0]
     if not moving.any():
         return np.full(n, fallback)
@@ -186,18 +214,20 @@ def yaw_from_velocity(v: np.ndarray, moving: np.ndarray, fallback: float, xy: np
         return yaw
     xy = np.asarray(xy, float)
     s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    turn = np.radians(hold_max_turn_deg)
     first = int(np.flatnonzero(moving)[0])
     held = ~moving
     held[:first] = False
     starts = np.flatnonzero(held & ~np.r_[False, held[:-1]])  # the first frame of each stop
     for a in starts:
-        last = a - 1  # the last moving frame before it
         b = a + int(np.argmax(~held[a:])) if (~held[a:]).any() else n
-        k = int(np.searchsorted(s, s[last] - hold_chord_m))
-        if s[last] - s[k] >= 0.5 * hold_chord_m:
-            yaw[a:b] = np.arctan2(xy[last, 1] - xy[k, 1], xy[last, 0] - xy[k, 0])
+        c = _chord(xy, s, a - 1, hold_chord_m, True, turn)  # a - 1: the last moving frame before it
+        if c is None and b < n:
+            c = _chord(xy, s, b, hold_chord_m, False, turn)
+        if c is not None:
+            yaw[a:b] = c
     if first > 0:
-        k = min(int(np.searchsorted(s, s[first] + hold_chord_m)), n - 1)
-        if s[k] - s[first] >= 0.5 * hold_chord_m:
-            yaw[:first] = np.arctan2(xy[k, 1] - xy[first, 1], xy[k, 0] - xy[first, 0])
+        c = _chord(xy, s, first, hold_chord_m, False, turn)
+        if c is not None:
+            yaw[:first] = c
     return yaw

@@ -40,7 +40,8 @@ Method (decisions recorded here and in ``data_spec/rejections.md``):
    exceeds ``moving_speed_mps``; while stopped it is held at the direction of the path's last
    ``hold_chord_m`` (10 m) before the stop, and frames before the first motion take that of its
    first 10 m (a slowing car's velocity direction is poorly known, and the frames standing still
-   draw the ground ahead again and again with it).  (Reversing is not modelled.)
+   draw the ground ahead again and again with it); where the path turns by more than
+   ``hold_max_turn_deg`` (8 deg) over those metres, the velocity's.  (Reversing is not modelled.)
 5. **Validate** (the report in ``trajectory.json``) and reject the clip with a
    reason code when it cannot be mapped (``data_spec/rejections.md``).
 
@@ -256,7 +257,7 @@ def _smooth_track(fw: CleanFixes, tf: np.ndarray, origin: GeoOrigin, t_frames: n
     moving = speed > cfg.moving_speed_mps
     fallback_course = fw.course[np.isfinite(fw.course)]
     fallback = float(yaw_from_course(fallback_course[0])) if fallback_course.size else 0.0
-    yaw = wrap_angle(yaw_from_velocity(vel, moving, fallback, pos, cfg.hold_chord_m))
+    yaw = wrap_angle(yaw_from_velocity(vel, moving, fallback, pos, cfg.hold_chord_m, cfg.hold_max_turn_deg))
     return _Track(fw=fw, tf=tf, xy=xy, acc=acc, use_pos=use_pos, fit=sm, pos=pos, vel=vel, speed=speed,
                   moving=moving, yaw=yaw)
 
