@@ -64,6 +64,7 @@ from bddmap.pixelmap.quality import marking_alignment
 from bddmap.core.geometry import wrap_angle
 from bddmap.ingest.info import read_info
 from bddmap.trajectory.config import TrajectoryConfig
+from bddmap.trajectory.smooth import standing_runs
 from bddmap.trajectory.stage import compute_trajectory
 from bddmap.synth import SCENARIOS
 from bddmap.synth.options import add_synth_options, cached_clip
@@ -115,21 +116,6 @@ def main(argv=None) -> int:
 
 
 # --------------------------------------------------------------------------- --stops
-def _standing(moving: np.ndarray, min_frames: int = 15) -> list[slice]:
-    """The runs of frames standing after the first motion, and the standing start, of at least ``min_frames``."""
-    first = int(np.flatnonzero(moving)[0])
-    out, i = [], first
-    while i < len(moving):
-        if moving[i]:
-            i += 1
-            continue
-        j = i + int(np.argmax(moving[i:])) if moving[i:].any() else len(moving)
-        if j - i >= min_frames:
-            out.append(slice(i, j))
-        i = j
-    return out + ([slice(0, first)] if first >= min_frames else [])
-
-
 def stops(args) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench_traj_"))
     rows, rejected = [], {}
@@ -148,7 +134,7 @@ def stops(args) -> int:
             continue
         if not np.asarray(t1.moving).any():
             continue
-        for sl in _standing(np.asarray(t1.moving, bool)):
+        for sl in (r for r in standing_runs(t1.moving) if r.stop - r.start >= 15):
             e0, e1 = (abs(float(np.degrees(np.angle(np.exp(1j * (t.yaw[sl] - yaw_true[sl]))).mean()))) for t in (t0, t1))
             rows.append((scen, seed, sl.stop - sl.start, "start" if sl.start == 0 else "stop", e0, e1))
     print(f"{'scenario':12s} {'seed':>4s} {'frames':>6s} {'':5s} {'velocity deg':>12s} {'chord deg':>9s}")

@@ -154,6 +154,21 @@ def _frame(v: np.ndarray, polys) -> tuple[np.ndarray, np.ndarray, list[tuple[flo
     return u, v, ext
 
 
+def _merged(a: tuple[Polygon, np.ndarray], b: tuple[Polygon, np.ndarray], max_gap: float, d: dict | None, g
+            ) -> tuple[Polygon, np.ndarray] | None:
+    """The one crossing two crossings (rectangle, stripes' direction) are pieces of
+    (:func:`merge_pieces_of_one`), else None."""
+    (pa, va), (pb, vb) = a, b
+    if abs(float(va @ vb)) / max(np.hypot(*va) * np.hypot(*vb), 1e-12) < math.cos(math.radians(15.0)):
+        return None
+    u, v, ((a0, a1, b0, b1), (c0, c1, e0, e1)) = _frame(va + (vb if float(va @ vb) >= 0 else -vb), (pa, pb))
+    if min(b1, e1) - max(b0, e0) < 0.5 * min(b1 - b0, e1 - e0) or max(a0, c0) - min(a1, c1) > max_gap:
+        return None  # not side by side along the stripes, or too far apart across them
+    A0, A1, B0, B1 = min(a0, c0), max(a1, c1), min(b0, e0), max(b1, e1)
+    poly = Polygon([A * u + B * v for A, B in ((A0, B0), (A1, B0), (A1, B1), (A0, B1))])
+    return (poly if d is None else refine_crossing(poly, v, d, g)), v
+
+
 def merge_pieces_of_one(crossings: list[tuple[Polygon, np.ndarray]], max_gap: float, d: dict | None = None, g=None
                         ) -> list[tuple[Polygon, np.ndarray]]:
     """Crossings (rectangle, the stripes' direction) that are pieces of one, made one: stripes
@@ -161,35 +176,19 @@ def merge_pieces_of_one(crossings: list[tuple[Polygon, np.ndarray]], max_gap: fl
     and at most ``max_gap`` m between them across the stripes (a stretch of stripes worn, under a
     car or found at another paint cut).  The union's rectangle in the stripes' frame, its sides
     refined again (:func:`refine_crossing`).  Two crossings of one junction lie along the road from
-    each other, not side by side, so they stay apart.  ``max_gap`` 0: none merged."""
+    each other, not side by side, so they stay apart.  ``max_gap`` 0: none merged.  After each
+    merge the pairs are looked at again from the first."""
     out = list(crossings)
     if max_gap <= 0:
         return out
-    cos_tol = math.cos(math.radians(15.0))
-    merged = True
-    while merged:
-        merged = False
-        for i in range(len(out)):
-            for j in range(i + 1, len(out)):
-                (pi, vi), (pj, vj) = out[i], out[j]
-                if abs(float(vi @ vj)) / max(np.hypot(*vi) * np.hypot(*vj), 1e-12) < cos_tol:
-                    continue
-                v = vi + (vj if float(vi @ vj) >= 0 else -vj)
-                u, v, ((a0, a1, b0, b1), (c0, c1, e0, e1)) = _frame(v, (pi, pj))
-                overlap_along = min(b1, e1) - max(b0, e0)
-                gap_across = max(a0, c0) - min(a1, c1)
-                if overlap_along < 0.5 * min(b1 - b0, e1 - e0) or gap_across > max_gap:
-                    continue
-                A0, A1, B0, B1 = min(a0, c0), max(a1, c1), min(b0, e0), max(b1, e1)
-                poly = Polygon([A * u + B * v for A, B in ((A0, B0), (A1, B0), (A1, B1), (A0, B1))])
-                if d is not None:
-                    poly = refine_crossing(poly, v, d, g)
-                out[i] = (poly, v)
-                del out[j]
-                merged = True
-                break
-            if merged:
-                break
+    def first_pair():
+        return next(((i, j, m) for i in range(len(out)) for j in range(i + 1, len(out))
+                     if (m := _merged(out[i], out[j], max_gap, d, g)) is not None), None)
+
+    while (pair := first_pair()) is not None:
+        i, j, m = pair
+        out[i] = m
+        del out[j]
     return out
 
 

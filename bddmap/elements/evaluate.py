@@ -205,9 +205,9 @@ def _truth_to_estimated(true_poses: np.ndarray, est: np.ndarray, source: np.ndar
     camera) and out with that frame's estimated pose -- the frame that wrote the map pixel it lands
     on (``source``, ``pixelmap_source.png`` on ``grid``; :func:`writer_frame_mover`) or, without a
     source map, the nearest frame (:func:`nearest_frame_mover`)."""
-    E = inverse(world_from_ego(true_poses))  # (n, 3, 3): true ego from true world per frame
-    M = world_from_ego(est) @ E  # (n, 3, 3): est_world_from_true_world per frame (the poses alone)
-    camera = None if ground is None else (E, np.asarray(ground, float))
+    E, W = inverse(world_from_ego(true_poses)), world_from_ego(est)  # (n, 3, 3): true ego <- world, est world <- ego
+    M = W @ E  # (n, 3, 3): est_world_from_true_world per frame (the poses alone)
+    camera = None if ground is None else (E, W, np.asarray(ground, float))
     if source is not None:
         return writer_frame_mover(true_poses[:, :2], M, source, grid, camera=camera)
     return nearest_frame_mover(true_poses[:, :2], M, camera=camera)
@@ -240,20 +240,21 @@ def _densified(coords, step: float = 1.0) -> np.ndarray:
 
 
 def _moved_by(M: np.ndarray, k: np.ndarray, pts: np.ndarray, camera=None) -> np.ndarray:
-    """``pts`` (N, 2), each moved by the rigid 3x3 ``M[k]``; with ``camera`` = (``E``, ``C``) (the
-    frames' true ego-from-world transforms, the ground as the estimated camera draws it:
-    :func:`ground_as_seen`) first carried by ``C`` in frame ``k``'s ego frame, where the frame can
-    have drawn it (within ``DRAWN_RANGE_M``, well below the estimated horizon: ``C``'s line at
-    infinity, some h / pitch error away, is never crossed)."""
+    """``pts`` (N, 2), each moved by the rigid 3x3 ``M[k]`` (= ``W[k] E[k]``); with ``camera`` =
+    (``E``, ``W``, ``C``) (the frames' true ego-from-world and estimated world-from-ego transforms,
+    the ground as the estimated camera draws it: :func:`ground_as_seen`) carried by ``C`` in frame
+    ``k``'s ego frame in between, where the frame can have drawn it (within ``DRAWN_RANGE_M``, well
+    below the estimated horizon: ``C``'s line at infinity, some h / pitch error away, is never
+    crossed)."""
     h = np.c_[pts, np.ones(len(pts))]
-    if camera is not None:
-        E, C = camera
-        q = np.einsum("nij,nj->ni", E[k], h)  # in frame k's true ego frame
-        s = q @ C.T
-        ok = (np.abs(q[:, 0]) <= DRAWN_RANGE_M) & (np.abs(q[:, 1]) <= DRAWN_RANGE_M) & (s[:, 2] > 0.5)
-        q[ok] = s[ok] / s[ok, 2:3]
-        h = np.einsum("nij,nj->ni", inverse(E[k]), q)
-    return np.einsum("nij,nj->ni", M[k][:, :2, :], h)
+    if camera is None:
+        return np.einsum("nij,nj->ni", M[k][:, :2, :], h)
+    E, W, C = camera
+    q = np.einsum("nij,nj->ni", E[k], h)  # in frame k's true ego frame
+    s = q @ C.T
+    ok = (np.abs(q[:, 0]) <= DRAWN_RANGE_M) & (np.abs(q[:, 1]) <= DRAWN_RANGE_M) & (s[:, 2] > 0.5)
+    q[ok] = s[ok] / s[ok, 2:3]
+    return np.einsum("nij,nj->ni", W[k][:, :2, :], q)
 
 
 def nearest_frame_mover(true_xy: np.ndarray, M: np.ndarray, camera=None):

@@ -12,7 +12,7 @@ import numpy as np
 from ..core.geometry import yaw_from_course
 from .config import TrajectoryConfig
 
-__all__ = ["hermite", "smooth", "yaw_from_velocity"]
+__all__ = ["hermite", "smooth", "standing_runs", "yaw_from_velocity"]
 
 
 def _transition(dt: float, q: float):
@@ -163,27 +163,33 @@ def hermite(t: np.ndarray, p: np.ndarray, m: np.ndarray, t_out: np.ndarray) -> t
     return pos, vel
 
 
+def standing_runs(moving: np.ndarray) -> list[slice]:
+    """The runs of frames not moving: those before the first motion (if any), then each stop after it."""
+    moving = np.asarray(moving, bool)
+    edges = np.flatnonzero(np.diff(np.r_[False, ~moving, False].astype(np.int8)))
+    return [slice(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
+
+
 def _chord(xy: np.ndarray, s: np.ndarray, end: int, length: float, back: bool, max_turn: float) -> float | None:
     """The direction of the path's ``length`` metres before (``back``) or after frame ``end``;
     None when the path there is shorter than half of it (also as the crow flies: a car that
     reversed), or when it turns by more than ``max_turn`` rad over that length (the previous or
     next ``length`` metres against these: on a tight turn a chord lags the heading by half of it)."""
-    def direction(a: int, b: int) -> float | None:
-        d = xy[b] - xy[a]
-        return float(np.arctan2(d[1], d[0])) if np.hypot(*d) >= 0.5 * length else None
+    step = -length if back else length
 
-    n = len(s)
-    if back:
-        k = int(np.searchsorted(s, s[end] - length))
-        c = direction(k, end) if s[end] - s[k] >= 0.5 * length else None
-        k0 = int(np.searchsorted(s, s[k] - length))
-        other = direction(k0, k) if c is not None and s[k] - s[k0] >= 0.5 * length else None
-    else:
-        k = min(int(np.searchsorted(s, s[end] + length)), n - 1)
-        c = direction(end, k) if s[k] - s[end] >= 0.5 * length else None
-        k1 = min(int(np.searchsorted(s, s[k] + length)), n - 1)
-        other = direction(k, k1) if c is not None and s[k1] - s[k] >= 0.5 * length else None
-    if c is not None and other is not None and abs(float(np.angle(np.exp(1j * (c - other))))) > max_turn:
+    def on(i: int) -> int:  # the frame ``step`` metres of path on from frame i (within the clip)
+        return min(int(np.searchsorted(s, s[i] + step)), len(s) - 1)
+
+    def direction(i: int, j: int) -> float | None:  # of the path from frame i to j (either order of time)
+        a, b = (j, i) if back else (i, j)
+        d = xy[b] - xy[a]
+        long_enough = s[b] - s[a] >= 0.5 * length and np.hypot(*d) >= 0.5 * length
+        return float(np.arctan2(d[1], d[0])) if long_enough else None
+
+    k = on(end)
+    c = direction(end, k)
+    other = direction(k, on(k)) if c is not None else None
+    if other is not None and abs(float(np.angle(np.exp(1j * (c - other))))) > max_turn:
         return None
     return c
 
@@ -215,19 +221,11 @@ def yaw_from_velocity(v: np.ndarray, moving: np.ndarray, fallback: float, xy: np
     xy = np.asarray(xy, float)
     s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
     turn = np.radians(hold_max_turn_deg)
-    first = int(np.flatnonzero(moving)[0])
-    held = ~moving
-    held[:first] = False
-    starts = np.flatnonzero(held & ~np.r_[False, held[:-1]])  # the first frame of each stop
-    for a in starts:
-        b = a + int(np.argmax(~held[a:])) if (~held[a:]).any() else n
-        c = _chord(xy, s, a - 1, hold_chord_m, True, turn)  # a - 1: the last moving frame before it
-        if c is None and b < n:
-            c = _chord(xy, s, b, hold_chord_m, False, turn)
+    for run in standing_runs(moving):
+        # before: from the last moving frame back; else (or at the clip's start) after: from the next one on
+        c = _chord(xy, s, run.start - 1, hold_chord_m, True, turn) if run.start > 0 else None
+        if c is None and run.stop < n:
+            c = _chord(xy, s, run.stop, hold_chord_m, False, turn)
         if c is not None:
-            yaw[a:b] = c
-    if first > 0:
-        c = _chord(xy, s, first, hold_chord_m, False, turn)
-        if c is not None:
-            yaw[:first] = c
+            yaw[run] = c
     return yaw
