@@ -100,6 +100,11 @@ def run_clip(root: Path, cid: str, force: bool, redo_elements: bool = False) -> 
         out["ruler_est"] = measure_clip(clip, root / "truth" / cid)
         out["pred_est"] = load_annotation(clip.path("elements"))
         out["pred_est_aligned"], out["estimated"]["pose_error"] = aligned(clip, tclip, out["pred_est"])
+        cal, true_h = clip.load_calibration(), float(tclip.load_calibration().camera_height)
+        prior = (cal.quality.get("height") or {}).get("prior_height")  # where the scale check gave it
+        out["estimated"]["height"] = {"error_pct": round(100.0 * (cal.camera_height / true_h - 1.0), 2),
+                                      "source": cal.method.get("height_source"),
+                                      "prior_error_pct": None if prior is None else round(100.0 * (prior / true_h - 1.0), 2)}
         rep = {k: clip.load_json(f"reports/{k}.json").get("seconds") for k in ("pixelmap", "elements")}
         out["estimated"].update({"pixelmap_s": rep["pixelmap"], "elements_s": rep["elements"]})
     return out
@@ -237,6 +242,11 @@ def print_results(results: dict, runs: list[dict]) -> None:
         print("  estimated trajectory vs truth: median position error per clip "
               + ", ".join(f"{e['median_m']:.1f}" for e in errs) + " m; after a rigid fit "
               + ", ".join(f"{e['median_after_rigid_fit_m']:.1f}" for e in errs) + " m")
+        hs = [r["estimated"]["height"] for r in runs if "pred_est" in r]
+        print("  camera height error per clip (its source; the lane-width prior's where the scale check gave it): "
+              + ", ".join(f"{h['error_pct']:+.1f} % ({h['source']}"
+                          + (f"; prior {h['prior_error_pct']:+.1f} %" if h.get("prior_error_pct") is not None else "") + ")"
+                          for h in hs))
         print(fmt_table("ESTIMATED poses, map rigidly aligned to the truth (diagnostic)",
                         results["estimated_rigidly_aligned"]["polyline"]))
     else:

@@ -16,7 +16,9 @@ direction at the last moving frame (``hold_chord_m`` 0, as before), on drives th
 standing start) of at least 15 frames the |mean yaw error| over its frames.  The frames standing
 still draw the ground ahead of them again and again, so this error lies on the map.
 
-    .venv/bin/python scripts/bench_trajectory.py --stops --seed 300 --seeds 24
+    .venv/bin/python scripts/bench_trajectory.py --stops --seed 300 --seeds 24 [--chords 5,10,15,20]
+
+``--chords``: also the mean error of other chord lengths (m) on the same stops.
 
 ``--vision``: GPS + vision (issue 28, item 7) against GPS alone, on rendered clips.  For
 ``--clips`` synthetic clips (seeds ``--seed``..., the scenarios in turn) the whole pipeline
@@ -77,6 +79,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quirks", action="store_true", help="repeated fixes and stops (real-phone quirks)")
     ap.add_argument("--vision", action="store_true", help="GPS + vision against GPS alone on rendered clips (see above)")
     ap.add_argument("--stops", action="store_true", help="the heading held while stopped, chord against velocity (see above)")
+    ap.add_argument("--chords", default="", metavar="M,M,..", help="with --stops: other chord lengths (m) compared too")
     add_synth_options(ap, size="640x360", duration=20.0, seed=100, clips=12)
     add_cache_and_json(ap)
     args = ap.parse_args(argv)
@@ -117,6 +120,7 @@ def main(argv=None) -> int:
 
 # --------------------------------------------------------------------------- --stops
 def stops(args) -> int:
+    chords = [float(c) for c in args.chords.split(",") if c.strip()]
     tmp = Path(tempfile.mkdtemp(prefix="bench_traj_"))
     rows, rejected = [], {}
     for k in range(args.seeds):
@@ -127,16 +131,16 @@ def stops(args) -> int:
         info.write_text(json.dumps(p.info()))
         _, _, yaw_true = p.to_truth.poses(*p.poses_internal.T)
         try:
-            t0, t1 = (compute_trajectory(read_info(info), synth.FPS, p.n_frames, TrajectoryConfig(hold_chord_m=h))
-                      for h in (0.0, TrajectoryConfig().hold_chord_m))
+            ts = [compute_trajectory(read_info(info), synth.FPS, p.n_frames, TrajectoryConfig(hold_chord_m=h))
+                  for h in (0.0, TrajectoryConfig().hold_chord_m, *chords)]
         except RejectedClip as e:
             rejected[e.reason] = rejected.get(e.reason, 0) + 1
             continue
-        if not np.asarray(t1.moving).any():
+        if not np.asarray(ts[1].moving).any():
             continue
-        for sl in (r for r in standing_runs(t1.moving) if r.stop - r.start >= 15):
-            e0, e1 = (abs(float(np.degrees(np.angle(np.exp(1j * (t.yaw[sl] - yaw_true[sl]))).mean()))) for t in (t0, t1))
-            rows.append((scen, seed, sl.stop - sl.start, "start" if sl.start == 0 else "stop", e0, e1))
+        for sl in (r for r in standing_runs(ts[1].moving) if r.stop - r.start >= 15):
+            errs = [abs(float(np.degrees(np.angle(np.exp(1j * (t.yaw[sl] - yaw_true[sl]))).mean()))) for t in ts]
+            rows.append((scen, seed, sl.stop - sl.start, "start" if sl.start == 0 else "stop", *errs))
     print(f"{'scenario':12s} {'seed':>4s} {'frames':>6s} {'':5s} {'velocity deg':>12s} {'chord deg':>9s}")
     for r in rows:
         print(f"{r[0]:12s} {r[1]:4d} {r[2]:6d} {r[3]:5s} {r[4]:12.2f} {r[5]:9.2f}")
@@ -148,6 +152,8 @@ def stops(args) -> int:
             print(f"|yaw error| held, {name}: median {np.median(a[:, col]):.2f} deg, mean {a[:, col].mean():.2f}, "
                   f"max {a[:, col].max():.2f}")
         print(f"chord better on {int((a[:, 1] < a[:, 0]).sum())} of {len(a)}")
+        for k, c in enumerate(chords):
+            print(f"|yaw error| held, chord of {c:g} m: median {np.median(a[:, 2 + k]):.2f} deg, mean {a[:, 2 + k].mean():.2f}")
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "rejected": rejected}, indent=1))
     return 0
