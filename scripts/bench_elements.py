@@ -148,15 +148,20 @@ def fmt_table(name: str, res: dict) -> str:
 
 
 #: the synth conditions of real footage (``--real``), each a set of ``SynthConfig`` fields
-REAL = {"shoulder": {"light_shoulder": True}, "wear": {"paint_wear": 0.6}, "parked": {"parked": 2}, "bias": {}}
+REAL = {"shoulder": {"light_shoulder": True}, "wear": {"paint_wear": 0.6}, "parked": {"parked": 2}, "bias": {},
+        "curb": {"edge_lines": False}}
+#: what ``--real`` (all) means: ``curb`` (no edge lines: the outer lanes end at the curb, an urban
+#: street) only when named, as the shoulder is drawn beyond the edge lines
+REAL_ALL = ("shoulder", "wear", "parked", "bias")
 
 
 def real_footage(seed: int, which: str = "all") -> dict:
     """The synth conditions of real footage (``--real [LIST]``): a light paved shoulder
     (``shoulder``), worn and faded paint (``wear``), two cars parked over the right curb
     (``parked``), a GPS speed bias of +5 % on even seeds and -5 % on odd ones (``bias``); the
-    default shadows across the road are always there.  ``which``: ``all`` or a comma list."""
-    names = list(REAL) if which == "all" else which.split(",")
+    default shadows across the road are always there.  ``which``: ``all`` (those four) or a comma
+    list, which may also name ``curb`` (no edge lines: the lanes end at the curb)."""
+    names = list(REAL_ALL) if which == "all" else which.split(",")
     fields = {}
     for n in names:
         fields.update(REAL[n])
@@ -272,7 +277,8 @@ def main() -> int:
     ap.add_argument("--real", nargs="?", const="all", default=None, metavar="LIST",
                     help="clips with the conditions of real footage (their own clip folders): all (default) or a "
                          "comma list of shoulder (light paved shoulders), wear (worn paint), parked (cars parked over "
-                         "the curb), bias (GPS speed bias +-5 %%)")
+                         "the curb), bias (GPS speed bias +-5 %%); all is those four; curb (no edge lines: the lanes end "
+                         "at the curb) only by name")
     args = ap.parse_args()
     if args.real and args.real != "all" and not set(args.real.split(",")) <= set(REAL):
         ap.error(f"--real takes all or a comma list of {', '.join(REAL)}, got {args.real!r}")

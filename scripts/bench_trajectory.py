@@ -88,7 +88,11 @@ def main(argv=None) -> int:
         return vision(args)
     if args.stops:
         return stops(args)
-    tmp = Path(tempfile.mkdtemp(prefix="bench_traj_"))
+    with tempfile.TemporaryDirectory(prefix="bench_traj_") as d:
+        return _gps_only(args, Path(d))
+
+
+def _gps_only(args, tmp: Path) -> int:
     rows, rejected = [], {}
     for scen in ("straight", "curve", "mixed"):
         for seed in range(args.seeds):
@@ -120,8 +124,12 @@ def main(argv=None) -> int:
 
 # --------------------------------------------------------------------------- --stops
 def stops(args) -> int:
+    with tempfile.TemporaryDirectory(prefix="bench_traj_") as d:
+        return _stops(args, Path(d))
+
+
+def _stops(args, tmp: Path) -> int:
     chords = [float(c) for c in args.chords.split(",") if c.strip()]
-    tmp = Path(tempfile.mkdtemp(prefix="bench_traj_"))
     rows, rejected = [], {}
     for k in range(args.seeds):
         seed = args.seed + k

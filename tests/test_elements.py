@@ -807,3 +807,29 @@ def test_worn_dashes_of_a_metre_make_one_line():
     assert len(items) == 1 and items[0]["pieces"] == 6 and items[0]["length"] == pytest.approx(51.2, abs=0.1)
     assert items[0]["painted"] == pytest.approx(7.2)
     assert divider_chains(pieces, d, [], 0.1, ElementsConfig(link_min_piece=2.0)) == []
+
+
+def _run_with_turned_ends(x0: float, x1: float, rng) -> np.ndarray:
+    """A road-outline run along y = 0 on 0.2 m cells (a staircase of +-0.1 m) whose first and last
+    0.6 m turn 0.5 m towards the road, as where the view's edge meets the road's edge."""
+    x = np.arange(x0, x1 + 1e-9, 0.2)
+    y = np.round(rng.uniform(-0.1, 0.1, len(x)) / 0.1) * 0.1
+    bend = np.clip(0.6 - np.minimum(x - x0, x1 - x), 0.0, None) / 0.6
+    return np.c_[x, y - 0.5 * bend]
+
+
+def test_join_boundaries_links_the_pieces_of_one_edge_whose_ends_turn_along_the_unseen():
+    from bddmap.elements.road import join_boundaries
+
+    rng = np.random.default_rng(3)
+    runs = [_run_with_turned_ends(a, b, rng) for a, b in ((0.0, 30.0), (33.5, 60.0), (63.0, 90.0))]
+    joined = join_boundaries(runs, ElementsConfig())
+    assert len(joined) == 1
+    ln = LineString(joined[0])
+    assert ln.length > 88.0 and ln.hausdorff_distance(LineString([(0.0, 0.0), (90.0, 0.0)])) < 0.7  # the runs, joined
+    # with the ends as they are, the turns read as a bend and no piece links
+    assert len(join_boundaries(runs, ElementsConfig(boundary_end_trim=0.0))) == 3
+    # a run across the road's direction stays apart
+    across = np.c_[np.full(40, 31.7), np.linspace(1.0, 9.0, 40)]
+    assert len(join_boundaries(runs[:2] + [across], ElementsConfig())) == 2
+

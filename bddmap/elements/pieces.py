@@ -139,12 +139,12 @@ def paint_pieces(paint: np.ndarray, grid, min_area_cells: int):
 
 
 # =========================================================================== linking
-def _link_candidates(lines: list[np.ndarray], cfg, obstacles) -> list[tuple[float, int, int]]:
+def _link_candidates(lines: list[np.ndarray], cfg, obstacles, tangent_reach: float = 1.5) -> list[tuple[float, int, int]]:
     """Candidate links between piece ends (end 2i = start of piece i, 2i+1 = its end),
-    as (cost, end a, end b), cheapest first."""
+    as (cost, end a, end b), cheapest first; each end's direction over its last ``tangent_reach`` m."""
     obst = shapely.STRtree(list(obstacles)) if len(obstacles) else None
     ends = np.array([[l[0], l[-1]] for l in lines]).reshape(-1, 2)  # end 2i = start of i, 2i+1 = end of i
-    tang = np.array([[end_tangent(l, False), end_tangent(l, True)] for l in lines]).reshape(-1, 2)
+    tang = np.array([[end_tangent(l, False, tangent_reach), end_tangent(l, True, tangent_reach)] for l in lines]).reshape(-1, 2)
     tree = cKDTree(ends)
     pairs = tree.query_pairs(cfg.link_gap, output_type="ndarray")
     cos_max = math.cos(math.radians(cfg.link_angle_deg))
@@ -227,12 +227,22 @@ def _walk_chains(nxt: dict[int, int], n: int) -> list[list[tuple[int, bool]]]:
     return chains
 
 
-def link_pieces(lines: list[np.ndarray], cfg, obstacles=()) -> list[list[tuple[int, bool]]]:
+def link_pieces(lines: list[np.ndarray], cfg, obstacles=(), also: tuple[list[np.ndarray], float] | None = None
+                ) -> list[list[tuple[int, bool]]]:
     """Chains of pieces: each a list of (piece index, reversed?) in order along the line.
 
     No link crosses one of ``obstacles`` (polygons: pedestrian crossings -- lines end at
-    junctions, they do not continue across them)."""
+    junctions, they do not continue across them).  ``also``: (another view of the same pieces,
+    one per piece, the reach in m of its end directions); a link either view allows is a
+    candidate (the cheaper cost counts)."""
     n = len(lines)
     if n == 0:
         return []
-    return _walk_chains(_accept_links(_link_candidates(lines, cfg, obstacles), n), n)
+    cands = _link_candidates(lines, cfg, obstacles)
+    if also is not None:
+        best: dict[tuple[int, int], float] = {}
+        for cost, a, b in cands + _link_candidates(also[0], cfg, obstacles, also[1]):
+            key = (min(a, b), max(a, b))
+            best[key] = min(cost, best.get(key, np.inf))
+        cands = sorted((c, a, b) for (a, b), c in best.items())
+    return _walk_chains(_accept_links(cands, n), n)

@@ -287,16 +287,35 @@ def boundaries_from_road(road: np.ndarray, seen: np.ndarray, grid, cfg) -> list[
     return out
 
 
+def _trimmed(run: np.ndarray, m: float) -> np.ndarray:
+    """``run`` without its first and last ``m`` m (runs shorter than ``4 m`` as they are)."""
+    s = arclen(run)
+    if m <= 0 or s[-1] < 4.0 * m:
+        return run
+    return run[(s >= m) & (s <= s[-1] - m)]
+
+
 def join_boundaries(runs: list[np.ndarray], cfg) -> list[np.ndarray]:
     """Join outline runs that continue each other across short gaps (an occluded or
-    unseen stretch of the same road edge): the divider linking with ``boundary_gap``."""
+    unseen stretch of the same road edge): the divider linking with ``boundary_gap``.
+
+    Where a run stops because the view's edge meets the road's edge, the outline's last cells
+    turn along the unseen area (0.3-0.9 m sideways within the last metre), which reads as a
+    bend: a link is also taken where the runs without their last ``boundary_end_trim`` m at
+    both ends, their ends' directions over 3 m, continue each other (0: the runs as they are
+    only)."""
     if len(runs) < 2:
         return runs
     lcfg = replace(cfg, link_gap=cfg.boundary_gap, link_lateral=0.5, link_angle_deg=20.0)
-    # the linker needs clean end directions: a lightly smoothed copy of each run
+    # the linker needs clean end directions: a lightly smoothed copy of each run, and one
+    # without its ends' last metre
     sm = [smooth_polyline(r, 0.5, 0.5) if len(r) > 2 else r for r in runs]
+    also = None
+    if cfg.boundary_end_trim > 0:
+        trimmed = [_trimmed(r, cfg.boundary_end_trim) for r in runs]
+        also = ([smooth_polyline(r, 0.5, 0.5) if len(r) > 2 else r for r in trimmed], 3.0)
     out = []
-    for ch in link_pieces(sm, lcfg):
+    for ch in link_pieces(sm, lcfg, also=also):
         out.append(np.vstack([sm[p][::-1] if rev else sm[p] for p, rev in ch]))
     return out
 

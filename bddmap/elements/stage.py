@@ -100,6 +100,7 @@ class ElementsConfig:
     paved_min_step: float = 4.0  # grey levels: the step that ends a paved shoulder (and 3 % of its grey)
     min_boundary_length: float = 4.0  # m
     boundary_gap: float = 10.0  # m: outline pieces this close that continue each other are one boundary
+    boundary_end_trim: float = 1.0  # m: off each outline piece's ends before they are linked (they turn along the unseen)
     extend_boundary: float = 5.0  # m: like extend_solid, for boundaries
     edge_reach: float = 1.0  # m: the asphalt's edge is looked for this far either side of the road's outline (0: off)
     edge_window: float = 0.4  # m: the ground compared before / beyond each candidate edge
@@ -137,6 +138,8 @@ class ElementsConfig:
         if not all(self.paint_ratio < r <= 1 for r in self.crossing_paint_ratios):
             raise BddmapError("invalid elements config: crossing_paint_ratios must be above paint_ratio and at most 1 "
                               "(set them too when raising paint_ratio; () for none)")
+        if not (self.boundary_end_trim >= 0 and self.boundary_gap >= 0):
+            raise BddmapError("invalid elements config: boundary_gap and boundary_end_trim must not be negative (m)")
         if not self.crossing_merge_gap >= 0:
             raise BddmapError("invalid elements config: crossing_merge_gap must be 0 (off) or more (m)")
         if self.edge_reach and (self.edge_reach < 0.1 or self.edge_window <= 0 or self.edge_smoothness < 0):
