@@ -17,7 +17,8 @@ per 100 m and the edit ratio, against the truth *as drawn on each clip's own pix
 ``--clips``) and on held-out seeds never tuned on (``--held-out-seed``, ``--held-out``).
 ``--real`` makes every clip with the conditions of real footage (``real_footage``: a light paved
 shoulder 1.5-2.5 m wide, worn and faded paint, two cars parked over the right curb, a GPS speed
-bias of +-5 %; shadows as always), in clip folders of their own; ``--real wear,parked`` only some.
+bias of +-5 %; shadows as always), in clip folders of their own; ``--real wear,parked`` only some;
+``--real curb`` (only by name) an urban street: no edge lines, the outer lanes end at the curb.
 ``--json OUT`` writes ``{"estimated": {class: {"ap", "recall_0.3m", "false_per_100m",
 "edit_ratio"}}, "true": {...}}`` for the held-out clips (the tuning clips under "tuning",
 the world-frame tables below under "world_frame").
@@ -150,8 +151,8 @@ def fmt_table(name: str, res: dict) -> str:
 #: the synth conditions of real footage (``--real``), each a set of ``SynthConfig`` fields
 REAL = {"shoulder": {"light_shoulder": True}, "wear": {"paint_wear": 0.6}, "parked": {"parked": 2}, "bias": {},
         "curb": {"edge_lines": False}}
-#: what ``--real`` (all) means: ``curb`` (no edge lines: the outer lanes end at the curb, an urban
-#: street) only when named, as the shoulder is drawn beyond the edge lines
+#: what ``--real`` (all) means; ``curb`` (no edge lines: the outer lanes end at the curb, an urban
+#: street) only when named (with ``shoulder`` its light shoulder starts right at the lanes)
 REAL_ALL = ("shoulder", "wear", "parked", "bias")
 
 

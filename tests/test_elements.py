@@ -826,7 +826,13 @@ def test_join_boundaries_links_the_pieces_of_one_edge_whose_ends_turn_along_the_
     joined = join_boundaries(runs, ElementsConfig())
     assert len(joined) == 1
     ln = LineString(joined[0])
-    assert ln.length > 88.0 and ln.hausdorff_distance(LineString([(0.0, 0.0), (90.0, 0.0)])) < 0.7  # the runs, joined
+    assert ln.length > 87.0 and ln.hausdorff_distance(LineString([(0.0, 0.0), (90.0, 0.0)])) < 0.7  # the runs, joined
+    xy = np.asarray(ln.coords)
+    inner = (xy[:, 0] > 1.0) & (xy[:, 0] < 89.0)
+    assert np.abs(xy[inner, 1]).max() < 0.15 and np.all(np.diff(xy[:, 0]) > 0)  # no turn left at a joint, no step back
+    # a sparse run (two points, 10 m) beside a dense one: trimmed by interpolation, joined
+    sparse = [np.array([[0.0, 0.0], [10.0, 0.0]]), _run_with_turned_ends(13.0, 40.0, rng)]
+    assert len(join_boundaries(sparse, ElementsConfig())) == 1
     # with the ends as they are, the turns read as a bend and no piece links
     assert len(join_boundaries(runs, ElementsConfig(boundary_end_trim=0.0))) == 3
     # a run across the road's direction stays apart

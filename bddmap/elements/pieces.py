@@ -240,6 +240,8 @@ def link_pieces(lines: list[np.ndarray], cfg, obstacles=(), also: tuple[list[np.
         return []
     cands = _link_candidates(lines, cfg, obstacles)
     if also is not None:
+        if len(also[0]) != n:
+            raise ValueError(f"link_pieces: {len(also[0])} pieces in the second view, {n} in the first")
         best: dict[tuple[int, int], float] = {}
         for cost, a, b in cands + _link_candidates(also[0], cfg, obstacles, also[1]):
             key = (min(a, b), max(a, b))

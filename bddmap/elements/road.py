@@ -287,12 +287,14 @@ def boundaries_from_road(road: np.ndarray, seen: np.ndarray, grid, cfg) -> list[
     return out
 
 
-def _trimmed(run: np.ndarray, m: float) -> np.ndarray:
-    """``run`` without its first and last ``m`` m (runs shorter than ``4 m`` as they are)."""
-    s = arclen(run)
-    if m <= 0 or s[-1] < 4.0 * m:
+def _trimmed(run: np.ndarray, m: float, start: bool = True, end: bool = True) -> np.ndarray:
+    """``run`` without its first (``start``) and last (``end``) ``m`` m, cut by interpolation; a
+    run shorter than 4 ``m`` as it is."""
+    L = float(arclen(run)[-1]) if len(run) > 1 else 0.0
+    if m <= 0 or L < 4.0 * m or not (start or end):
         return run
-    return run[(s >= m) & (s <= s[-1] - m)]
+    cut = np.asarray(substring(LineString(run), m if start else 0.0, L - m if end else L).coords)[:, :2]
+    return cut if len(cut) >= 2 else run
 
 
 def join_boundaries(runs: list[np.ndarray], cfg) -> list[np.ndarray]:
@@ -301,9 +303,9 @@ def join_boundaries(runs: list[np.ndarray], cfg) -> list[np.ndarray]:
 
     Where a run stops because the view's edge meets the road's edge, the outline's last cells
     turn along the unseen area (0.3-0.9 m sideways within the last metre), which reads as a
-    bend: a link is also taken where the runs without their last ``boundary_end_trim`` m at
-    both ends, their ends' directions over 3 m, continue each other (0: the runs as they are
-    only)."""
+    bend: a link is also taken where the runs without ``boundary_end_trim`` m at each end (runs
+    under 4 x that as they are), their ends' directions over 3 m, continue each other (0: the
+    runs as they are only).  The joined line leaves out that much of each linked end (the turn)."""
     if len(runs) < 2:
         return runs
     lcfg = replace(cfg, link_gap=cfg.boundary_gap, link_lateral=0.5, link_angle_deg=20.0)
@@ -316,7 +318,16 @@ def join_boundaries(runs: list[np.ndarray], cfg) -> list[np.ndarray]:
         also = ([smooth_polyline(r, 0.5, 0.5) if len(r) > 2 else r for r in trimmed], 3.0)
     out = []
     for ch in link_pieces(sm, lcfg, also=also):
-        out.append(np.vstack([sm[p][::-1] if rev else sm[p] for p, rev in ch]))
+        if len(ch) == 1:
+            out.append(sm[ch[0][0]])
+            continue
+        parts = []
+        for k, (p, rev) in enumerate(ch):
+            r = runs[p][::-1] if rev else runs[p]
+            # the linked ends without their turn
+            r = _trimmed(r, cfg.boundary_end_trim, start=k > 0, end=k < len(ch) - 1)
+            parts.append(smooth_polyline(r, 0.5, 0.5) if len(r) > 2 else r)
+        out.append(np.vstack(parts))
     return out
 
 
