@@ -86,10 +86,8 @@ def main(argv=None) -> int:
     print_load("bench_trajectory")
     if args.vision:
         return vision(args)
-    if args.stops:
-        return stops(args)
-    with tempfile.TemporaryDirectory(prefix="bench_traj_") as d:
-        return _gps_only(args, Path(d))
+    with tempfile.TemporaryDirectory(prefix="bench_traj_") as d:  # the info files written for each drive
+        return (stops if args.stops else _gps_only)(args, Path(d))
 
 
 def _gps_only(args, tmp: Path) -> int:
@@ -123,12 +121,7 @@ def _gps_only(args, tmp: Path) -> int:
 
 
 # --------------------------------------------------------------------------- --stops
-def stops(args) -> int:
-    with tempfile.TemporaryDirectory(prefix="bench_traj_") as d:
-        return _stops(args, Path(d))
-
-
-def _stops(args, tmp: Path) -> int:
+def stops(args, tmp: Path) -> int:
     chords = [float(c) for c in args.chords.split(",") if c.strip()]
     rows, rejected = [], {}
     for k in range(args.seeds):
