@@ -5,8 +5,8 @@ Measured side by side in one run on the same clip (default: 40 s at 1280x720):
 
   (a) decode only: read every frame with OpenCV (the physical floor);
   (b) build-pixelmap: the whole command in a fresh process (ingest, trajectory,
-      calibration, IPM pixel map) -- its wall time, b/a, frames per second and
-      peak RSS;
+      calibration, IPM pixel map, pre-annotations) -- its wall time, b/a, frames
+      per second, CPU time and peak RSS;
   (c) accuracy: painted markings against the true map (bddmap.pixelmap.quality), for the
       map built with the true poses and camera and for the map the command built
       with the estimated trajectory and calibration.
@@ -49,6 +49,12 @@ def decode_only(video: Path) -> tuple[float, int]:
     return time.perf_counter() - t, n
 
 
+def _child_cpu() -> float:
+    """User + system CPU seconds of the finished child processes so far."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def truth_map(root: Path, cid: str, hood_margin: int = 4):
     P = json.loads((root / "truth" / cid / "poses.json").read_text())
     C = json.loads((root / "truth" / cid / "camera.json").read_text())
@@ -81,13 +87,15 @@ def main() -> int:
     video = next((work / "videos").glob("*.mov"))
     cid = video.stem
 
-    decs, builds = [], []
+    decs, builds, cpus = [], [], []
     for _ in range(max(1, args.repeat)):
         t_dec, n = decode_only(video)
+        c0 = _child_cpu()
         t0 = time.perf_counter()
         r = subprocess.run(bddmap + ["build-pixelmap", str(video), "--force", "--quiet"], capture_output=True, text=True)
         decs.append(t_dec)
         builds.append(time.perf_counter() - t0)
+        cpus.append(_child_cpu() - c0)
     t_dec, t_build = float(np.median(decs)), float(np.median(builds))
     rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print(f"clip: {video} ({n} frames, {size_text(args.size)}); medians of {len(decs)} alternating runs")
@@ -96,6 +104,8 @@ def main() -> int:
     print(f"(b) build-pixelmap  : {t_build:6.2f} s  {n / t_build:7.1f} fps   ratio b/a = {t_build / t_dec:.2f}"
           f"   peak RSS {rss_mb:.0f} MB   (runs: {', '.join(f'{x:.2f}' for x in builds)})")
     print(f"    ratio per (a, b) pair: median {float(np.median(pair)):.2f}, range {pair[0]:.2f}-{pair[-1]:.2f}")
+    print(f"    CPU time (user + system, all threads): median {float(np.median(cpus)):.2f} s"
+          f"   (runs: {', '.join(f'{x:.2f}' for x in cpus)}; what a batch of clips on all cores pays per clip)")
     print("    " + (r.stdout.strip() or r.stderr.strip()))
 
     truth = load_annotation(work / "truth" / cid / "map.json")

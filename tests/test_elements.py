@@ -317,6 +317,24 @@ def test_evidence_grid_memory_follows_the_area():
     assert d["visits"][0, 0] == 2 and d["paint"][0, 0] == 128 and d["bg"][0, 0] == 90
 
 
+def test_evidence_counts_saturate_and_the_sums_go_on():
+    """Past 65535 frames a count stays at 65535 (uint16) while the other cells and the sums go on."""
+    g = EvidenceGrid(0.1, tile=4)
+    seen = np.array([[True, True, False]])
+    paint = np.array([[True, False, False]])
+    f32 = np.ones((1, 3), np.float32)
+    ev = FrameEvidence(0, 0, seen, paint, ~seen, f32, f32, f32)
+    g.frames = 65533  # as if that many frames had been added: 3 more reach the ceiling
+    t = g._get((0, 0))
+    t["visits"][0, 0] = t["paint"][0, 0] = 65533
+    for _ in range(3):
+        g.add(ev)
+    assert t["visits"][0, 0] == 65535 and t["paint"][0, 0] == 65535  # not wrapped to 0
+    assert t["visits"][0, 1] == 3 and t["paint"][0, 1] == 0 and t["visits"][0, 2] == 0
+    assert t["bg"][0, 0] == 3 and t["bg"][0, 2] == 0  # a cell not seen adds nothing
+    assert g.frames == 65536
+
+
 def test_simplification_keeps_every_line_within_its_tolerance(truth_clip, tmp_path):
     """Without simplification vertices come every ~1.5 m; with it (the default) each line stays
     within 0.1 m of that dense line, keeps its ends, and a reviewer has far fewer vertices to drag."""

@@ -166,6 +166,9 @@ class EvidenceGrid:
         near = ev.visit if ev.near is None else ev.visit & ev.near
         src = {"visits": ev.visit, "paint": ev.paint, "yellow": ev.yellow, "bg": ev.bg, "chroma": ev.chroma, "gray": ev.gray,
                "near_visits": near, "near_paint": ev.paint & near, "near_yellow": ev.yellow & near}
+        # a count grows by at most 1 per frame: below 65535 frames none can saturate, and the
+        # masks add as they are (bool -> uint16); the sums add 0 where the cell was not visited
+        saturable = self.frames >= 65535
         for tr in range(r_lo // T, r_hi // T + 1):
             for tc in range(c_lo // T, c_hi // T + 1):
                 gr0, gr1 = max(tr * T, r_lo), min((tr + 1) * T - 1, r_hi)
@@ -178,11 +181,13 @@ class EvidenceGrid:
                 ts = (slice(gr0 - tr * T, gr1 - tr * T + 1), slice(gc0 - tc * T, gc1 - tc * T + 1))
                 for name in _COUNTS:
                     a = t[name][ts]
-                    inc = (src[name][ps] & m) & (a < 65535)
-                    a += inc.astype(np.uint16)
+                    inc = src[name][ps] & m
+                    if saturable:
+                        inc &= a < 65535
+                    a += inc
                 for name in ("bg", "chroma", "gray"):
                     a = t[name][ts]
-                    a += np.where(m, src[name][ps], np.float32(0))
+                    a += src[name][ps] * m
         e = self.extent
         self.extent = (r_lo, r_hi, c_lo, c_hi) if e is None else (min(e[0], r_lo), max(e[1], r_hi), min(e[2], c_lo), max(e[3], c_hi))
         self.frames += 1
