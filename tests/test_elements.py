@@ -362,11 +362,13 @@ def test_simplification_keeps_every_line_within_its_tolerance(truth_clip, tmp_pa
 
 
 # --------------------------------------------------------------------------- the asphalt's edge
-def _edge_scene(edge_y: float, shadow: bool, step: float = 30.0, seed: int = 0):
+def _edge_scene(edge_y: float, shadow: bool, step: float = 30.0, seed: int = 0, sidewalk_shadow: bool = False):
     """Fine rasters (0.1 m) of a straight road edge at world y = ``edge_y`` (asphalt below, a
     lighter shoulder above, textured), optionally a 3 m shadow over the edge at x = 20 m that
-    darkens both sides to asphalt grey; the coarse road mask (0.2 m) of a threshold between the
-    two, as the vectorizer makes it (its outline quantized, bulging into the shadow)."""
+    darkens both sides to asphalt grey, or (``sidewalk_shadow``) a tree's shadow 7 m long and 2 m
+    deep on the shoulder alone at x = 20 m, darker than the asphalt; the coarse road mask (0.2 m)
+    of a threshold between the two, as the vectorizer makes it (its outline quantized, bulging
+    into the shadow)."""
     from bddmap.core.geometry import PixelmapGrid
 
     rng = np.random.default_rng(seed)
@@ -379,6 +381,9 @@ def _edge_scene(edge_y: float, shadow: bool, step: float = 30.0, seed: int = 0):
     bg = 85.0 + step * frac + rng.normal(0.0, 4.0, X.shape)
     if shadow:
         bg = np.where(np.hypot(X - 20.0, Y - edge_y) < 1.5, 0.72 * bg, bg)
+    if sidewalk_shadow:
+        blob = np.hypot((X - 20.0) / 3.5, (Y - edge_y) / 2.0) < 1.0
+        bg = np.where(blob & (Y > edge_y), 0.6 * bg, bg)
     d = {"seen": np.ones(X.shape, np.uint8), "bg": np.clip(bg, 0, 255).astype(np.uint8),
          "chroma": np.full(X.shape, 3, np.uint8)}
     fr = 2
@@ -413,6 +418,60 @@ def test_refine_edge_finds_the_asphalt_edge_to_a_few_centimetres(edge_y):
     assert err[np.abs(out[:, 0] - 20.0) > 2.5].max() < 0.05 and err.max() < 0.2, err.max()
     # the coarse outline is quantized to its 0.2 m cells and bulges into the shadow
     assert coarse_err.max() > 1.0 and np.median(coarse_err) > 2 * np.median(err)
+
+
+def test_refine_edge_cuts_off_a_bulge_into_a_shadow_on_the_sidewalk():
+    """A shadow on the shoulder alone, darker than the asphalt: the road's outline bulges 2 m into
+    it over 7 m and the shadow's rim is a step as strong as the edge's; the refined edge stays on
+    the asphalt's edge across it (within 0.3 m), which it follows without the opened reference."""
+    from bddmap.elements.road import refine_edge
+
+    d, g, road, gc = _edge_scene(0.37, shadow=False, sidewalk_shadow=True)
+    line = _outline(road, gc)[5:-5]
+    assert np.abs(line[:, 1] - 0.37).max() > 1.5  # the outline's bulge
+    out, moved = refine_edge(line, d, g, road, gc, ElementsConfig())
+    assert moved
+    err = np.abs(out[:, 1] - 0.37)
+    assert err.max() < 0.3 and np.median(err) < 0.03, (err.max(), np.median(err))
+    old, _ = refine_edge(line, d, g, road, gc, ElementsConfig(edge_open_length=0.0))
+    assert np.abs(old[:, 1] - 0.37).max() > 0.5  # the smoothed outline alone: on the shadow's rim
+
+
+def test_the_opened_reference_keeps_a_corner():
+    """A road edge 40 m long that turns into a side street round a curb of 5 m radius, with a
+    shadow on the sidewalk at x = 20 m, traced as the pipeline traces it: the refined edge leaves
+    the shadow's bulge out and still goes round the corner (within 0.15 m of the true edge)."""
+    from shapely.geometry import LineString, Point
+
+    from bddmap.core.geometry import PixelmapGrid
+    from bddmap.elements.road import boundaries_from_road, join_boundaries, refine_edge
+
+    rng = np.random.default_rng(0)
+    g = PixelmapGrid(x0=0.0, y0=12.0, resolution=0.1, width=800, height=240)  # x 0..80, y 12..-12
+    X, Y = np.meshgrid(g.x0 + g.resolution * np.arange(g.width), g.y0 - g.resolution * np.arange(g.height))
+    e, r = 0.37, 5.0
+    block = (X < 45) & (Y > e) & ~((X > 40) & (Y < e + r) & (np.hypot(X - 40, Y - e - r) > r))
+    block |= (X > 55) & (Y > e) & ~((X < 60) & (Y < e + r) & (np.hypot(X - 60, Y - e - r) > r))
+    bg = np.where(block | (Y < -8), 115.0, 85.0) + rng.normal(0.0, 4.0, X.shape)
+    bg = np.where((np.hypot((X - 20.0) / 3.5, (Y - e) / 2.0) < 1.0) & (Y > e), 0.6 * bg, bg)  # the shadow
+    bg = cv2.GaussianBlur(bg.astype(np.float32), (0, 0), 0.7)
+    d = {"seen": np.ones(X.shape, np.uint8), "bg": np.clip(bg, 0, 255).astype(np.uint8),
+         "chroma": np.full(X.shape, 3, np.uint8)}
+    gc = PixelmapGrid(x0=g.x0 + 0.05, y0=g.y0 - 0.05, resolution=0.2, width=400, height=120)
+    road = (cv2.resize(bg, (gc.width, gc.height), interpolation=cv2.INTER_AREA) < 100).astype(np.uint8)
+    cfg = ElementsConfig()
+    runs = join_boundaries(boundaries_from_road(road, np.ones(road.shape, bool), gc, cfg), cfg)
+    line = min(runs, key=lambda b: np.hypot(*(b - [20.0, e]).T).min())  # the one past the shadow
+    arc = [(40 + r * np.sin(t), e + r - r * np.cos(t)) for t in np.linspace(0, np.pi / 2, 50)]
+    truth = LineString([(0.0, e), *arc, (45.0, 12.0)])
+
+    def err(b):
+        return np.array([truth.distance(Point(p)) for p in b])
+
+    out, moved = refine_edge(line, d, g, road, gc, cfg)
+    assert moved and err(out).max() < 0.15, err(out).max()
+    old, _ = refine_edge(line, d, g, road, gc, ElementsConfig(edge_open_length=0.0))
+    assert err(old).max() > 1.0  # on the shadow's rim without the opening
 
 
 def test_refine_edge_keeps_the_outline_where_the_ground_shows_no_edge():
@@ -648,10 +707,12 @@ def test_faded_yellow_keeps_clear_of_found_paint_and_of_crossings():
 
 
 def test_config_refuses_unusable_shoulder_and_faded_settings():
-    for bad in ({"paved_shoulder_max": 0.5}, {"faded_clearance": -0.1}, {"faded_contrast": -1.0}):
+    for bad in ({"paved_shoulder_max": 0.5}, {"faded_clearance": -0.1}, {"faded_contrast": -1.0},
+                {"edge_open_length": 0.5}, {"edge_open_length": -1.0}, {"edge_open_max_turn": 0.0},
+                {"edge_open_min_bump": -0.1}):
         with pytest.raises(BddmapError, match="invalid elements config"):
             ElementsConfig(**bad).check()
-    ElementsConfig(paved_shoulder_max=0.0, faded_contrast=0.0).check()  # both off
+    ElementsConfig(paved_shoulder_max=0.0, faded_contrast=0.0, edge_open_length=0.0).check()  # all off
 
 
 def _worn_centre_line_grid(n_frames: int = 10):

@@ -12,6 +12,8 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import shapely
+from scipy.ndimage import gaussian_filter1d, maximum_filter1d, minimum_filter1d
+from scipy.spatial import cKDTree
 from shapely.geometry import LineString, Polygon
 from shapely.ops import substring
 
@@ -354,10 +356,72 @@ def _best_path(score: np.ndarray, smoothness: float) -> np.ndarray:
     return j
 
 
+def _ray_offsets(q: np.ndarray, out_n: np.ndarray, line: np.ndarray, reach: float) -> np.ndarray:
+    """How far (m, along ``out_n``) ``line`` lies off each point of ``q``: the nearest crossing of
+    its normal within ``reach``; NaN where the normal does not meet it."""
+    rays = shapely.linestrings(np.stack([q - reach * out_n, q + reach * out_n], axis=1))
+    o = np.full(len(q), np.nan)
+    for i, h in enumerate(shapely.intersection(rays, LineString(line))):
+        pts = shapely.get_coordinates(h)
+        if len(pts):
+            off = (pts - q[i]) @ out_n[i]
+            o[i] = off[np.argmin(np.abs(off))]
+    return o
+
+
+def _opened_reference(line: np.ndarray, q: np.ndarray, out_n: np.ndarray, length: float, max_turn: float,
+                      min_bump: float, margin: float, step: float = 0.5, reach: float = 4.0) -> np.ndarray:
+    """Offsets (m, along ``out_n``) that move the stations ``q`` (the outline ``line`` smoothed,
+    ``step`` apart) onto the outline without its outward bumps shorter than ``length``.
+
+    What is dark enough to pass for road (a shadow on the sidewalk or the grass, a parked car)
+    pushes the road's outline outward over a few metres, never inward; a smoothed copy keeps part
+    of every such bump and spreads it along the road.  So the outline is measured from a copy
+    smoothed over ``length`` (a bump hardly moves it) and those offsets, smoothed over 1 m, are
+    opened (a minimum, then a maximum, over ``length``: the bumps go, what runs on longer stays).
+    Where the outline stands out of the opened offsets by at least ``min_bump`` (and ``margin``
+    either side, where ``q`` bends towards the bump) the reference takes the opened offsets;
+    elsewhere ``q`` stays as it is (offset 0), and so it does within ``length`` of the ends, where
+    the long copy turns more than ``max_turn`` degrees over ``length`` (a corner, whose curb is a
+    bump of the same size) and where a normal meets neither line.  The offsets are smoothed again
+    (1 m) at the end."""
+    n = len(q)
+    base = smooth_polyline(line, length, step)
+    b = _ray_offsets(q, out_n, base, reach)  # the long copy, seen from the stations
+    rel = _ray_offsets(q, out_n, line, reach) - b  # the outline off the long copy
+    w = max(1, int(round(length / step)) | 1)
+    ok = np.isfinite(rel)
+    if ok.sum() < w:
+        return np.zeros(n)
+    idx = np.arange(n)
+    # smoothed first (1 m): the outline's own steps of a cell are not bumps, and their lower
+    # envelope would pull it inward
+    rel = gaussian_filter1d(np.interp(idx, idx[ok], rel[ok]), 1.0 / step, mode="nearest")
+    opened = maximum_filter1d(minimum_filter1d(rel, w, mode="nearest"), w, mode="nearest")
+    m, j, h = len(base), np.arange(len(base)), w // 2
+    t = base[np.minimum(j + 1, m - 1)] - base[np.maximum(j - 1, 0)]
+    heading = np.unwrap(np.arctan2(t[:, 1], t[:, 0]))
+    turning = np.abs(heading[np.minimum(j + h, m - 1)] - heading[np.maximum(j - h, 0)]) > np.radians(max_turn)
+    # each station's nearest point of the long copy tells whether it lies at a corner
+    corner = maximum_filter1d(turning[cKDTree(base).query(q)[1]].astype(np.uint8), w, mode="nearest") > 0
+    corner[:w] = corner[-w:] = True
+    # only the bumps at least min_bump high go (with the stretch the smoothed copy bends towards
+    # them, ``margin`` m either side); elsewhere q stays, as without the opening
+    cut = np.zeros(n, bool)
+    for a, e in _runs(rel - opened > 0.05):
+        if (rel - opened)[a:e].max() >= min_bump:
+            cut[a:e] = True
+    cut = maximum_filter1d(cut.astype(np.uint8), 2 * int(round(margin / step)) + 1, mode="nearest") > 0
+    cut &= ~corner & np.isfinite(b)
+    o = np.where(cut, np.nan_to_num(b) + opened, 0.0)
+    return gaussian_filter1d(o, 1.0 / step, mode="nearest")
+
+
 def refine_edge(line: np.ndarray, d: dict, g, road: np.ndarray, gc, cfg) -> tuple[np.ndarray, bool]:
     """The road outline ``line`` (world, from the coarse ``road`` mask on ``gc``) moved onto the
     asphalt's edge: per station every 0.5 m along a smoothed copy of it (Gaussian
-    ``edge_ref_sigma``), the strongest step of the ground away from the asphalt within
+    ``edge_ref_sigma``; its short outward bumps cut off, :func:`_opened_reference`, unless
+    ``edge_open_length`` is 0), the strongest step of the ground away from the asphalt within
     ``edge_reach`` across it, on the fine rasters ``d`` (grid ``g``).
 
     The step at an offset is the mean over ``edge_window`` beyond it minus the mean over
@@ -376,6 +440,9 @@ def refine_edge(line: np.ndarray, d: dict, g, road: np.ndarray, gc, cfg) -> tupl
     if abs(left - right) < 0.3:
         return line, False
     out_n = -n if left > right else n  # pointing off the road
+    if cfg.edge_open_length > 0:
+        q = q + _opened_reference(line, q, out_n, cfg.edge_open_length, cfg.edge_open_max_turn, cfg.edge_open_min_bump,
+                                  2.0 * cfg.edge_ref_sigma)[:, None] * out_n
     step = 0.05
     k = max(1, int(round(cfg.edge_window / step)))
     offs = np.arange(-cfg.edge_reach - cfg.edge_window, cfg.edge_reach + cfg.edge_window + step / 2, step)

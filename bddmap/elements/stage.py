@@ -105,6 +105,9 @@ class ElementsConfig:
     edge_reach: float = 1.0  # m: the asphalt's edge is looked for this far either side of the road's outline (0: off)
     edge_window: float = 0.4  # m: the ground compared before / beyond each candidate edge
     edge_ref_sigma: float = 3.0  # m: the outline smoothed by this before the search (bulges into shadows removed)
+    edge_open_length: float = 8.0  # m: ... after its outward bumps shorter than this are cut off (0: not) ...
+    edge_open_max_turn: float = 15.0  # deg: ... where it turns less than this over that length (not at a corner) ...
+    edge_open_min_bump: float = 0.5  # m: ... and they stand out at least this far
     edge_smoothness: float = 8.0  # grey levels per 0.05 m the edge moves between stations 0.5 m apart
     edge_min_step: float = 8.0  # grey levels: a weaker step takes its neighbours' offset
     # ---- crossings
@@ -145,6 +148,10 @@ class ElementsConfig:
         if self.edge_reach and (self.edge_reach < 0.1 or self.edge_window <= 0 or self.edge_smoothness < 0):
             raise BddmapError("invalid elements config: edge_reach must be 0 (off) or at least 0.1 m, edge_window "
                               "positive and edge_smoothness not negative")
+        if (not (self.edge_open_length == 0 or self.edge_open_length >= 1.0) or not 0 < self.edge_open_max_turn <= 180
+                or not self.edge_open_min_bump >= 0):
+            raise BddmapError("invalid elements config: edge_open_length must be 0 (off) or at least 1 m, "
+                              "edge_open_max_turn within (0, 180] deg and edge_open_min_bump not negative (m)")
         if self.paved_shoulder_max and self.paved_shoulder_max < 1.0:
             raise BddmapError("invalid elements config: paved_shoulder_max must be 0 (off) or at least 1 m")
         if min(self.faded_contrast, self.faded_contrast_rel, self.faded_chroma, self.faded_clearance) < 0:
