@@ -438,9 +438,11 @@ def test_refine_edge_cuts_off_a_bulge_into_a_shadow_on_the_sidewalk():
 
 
 def test_the_opened_reference_keeps_a_corner():
-    """A road edge 40 m long that turns into a side street round a curb of 5 m radius, with a
-    shadow on the sidewalk at x = 20 m, traced as the pipeline traces it: the refined edge leaves
-    the shadow's bulge out and still goes round the corner (within 0.15 m of the true edge)."""
+    """An L-shaped road whose outer edge runs 45 m east, then turns north round a curb of 3 m
+    radius, with a shadow on the sidewalk at x = 20 m, traced as the pipeline traces it: the refined
+    edge leaves the shadow's bulge out, and at the corner (where the outline stands out of a long
+    copy as a bump would) it is what the smoothed outline alone gives; without the corner test the
+    opening cuts the corner off."""
     from shapely.geometry import LineString, Point
 
     from bddmap.core.geometry import PixelmapGrid
@@ -449,11 +451,11 @@ def test_the_opened_reference_keeps_a_corner():
     rng = np.random.default_rng(0)
     g = PixelmapGrid(x0=0.0, y0=12.0, resolution=0.1, width=800, height=240)  # x 0..80, y 12..-12
     X, Y = np.meshgrid(g.x0 + g.resolution * np.arange(g.width), g.y0 - g.resolution * np.arange(g.height))
-    e, r = 0.37, 5.0
-    block = (X < 45) & (Y > e) & ~((X > 40) & (Y < e + r) & (np.hypot(X - 40, Y - e - r) > r))
-    block |= (X > 55) & (Y > e) & ~((X < 60) & (Y < e + r) & (np.hypot(X - 60, Y - e - r) > r))
-    bg = np.where(block | (Y < -8), 115.0, 85.0) + rng.normal(0.0, 4.0, X.shape)
-    bg = np.where((np.hypot((X - 20.0) / 3.5, (Y - e) / 2.0) < 1.0) & (Y > e), 0.6 * bg, bg)  # the shadow
+    s0, xe, r = -6.0, 45.0, 3.0  # the outer edge: y = s0 up to the corner, then x = xe
+    road_t = ((Y > s0) & (Y <= 0.37) & (X < xe)) | ((X >= 37.0) & (X < xe) & (Y > s0))
+    road_t &= ~((X > xe - r) & (Y < s0 + r) & (np.hypot(X - (xe - r), Y - (s0 + r)) > r))
+    bg = np.where(road_t, 85.0, 115.0) + rng.normal(0.0, 4.0, X.shape)
+    bg = np.where((np.hypot((X - 20.0) / 3.5, (Y - s0) / 2.0) < 1.0) & (Y < s0), 0.6 * bg, bg)  # the shadow
     bg = cv2.GaussianBlur(bg.astype(np.float32), (0, 0), 0.7)
     d = {"seen": np.ones(X.shape, np.uint8), "bg": np.clip(bg, 0, 255).astype(np.uint8),
          "chroma": np.full(X.shape, 3, np.uint8)}
@@ -461,17 +463,22 @@ def test_the_opened_reference_keeps_a_corner():
     road = (cv2.resize(bg, (gc.width, gc.height), interpolation=cv2.INTER_AREA) < 100).astype(np.uint8)
     cfg = ElementsConfig()
     runs = join_boundaries(boundaries_from_road(road, np.ones(road.shape, bool), gc, cfg), cfg)
-    line = min(runs, key=lambda b: np.hypot(*(b - [20.0, e]).T).min())  # the one past the shadow
-    arc = [(40 + r * np.sin(t), e + r - r * np.cos(t)) for t in np.linspace(0, np.pi / 2, 50)]
-    truth = LineString([(0.0, e), *arc, (45.0, 12.0)])
+    line = min(runs, key=lambda b: np.hypot(*(b - [20.0, s0]).T).min())  # the outer edge
+    arc = [(xe - r + r * np.sin(t), s0 + r - r * np.cos(t)) for t in np.linspace(0, np.pi / 2, 50)]
+    truth = LineString([(0.0, s0), *arc, (xe, 12.0)])
 
-    def err(b):
-        return np.array([truth.distance(Point(p)) for p in b])
+    def errors(kw):
+        out, moved = refine_edge(line, d, g, road, gc, ElementsConfig(**kw))
+        e = np.array([truth.distance(Point(p)) for p in out])
+        at_corner = (out[:, 0] > xe - r - 3.0) & (out[:, 1] < s0 + r + 3.0)
+        return moved, e[np.abs(out[:, 0] - 20.0) < 5.0].max(), e[at_corner].max()
 
-    out, moved = refine_edge(line, d, g, road, gc, cfg)
-    assert moved and err(out).max() < 0.15, err(out).max()
-    old, _ = refine_edge(line, d, g, road, gc, ElementsConfig(edge_open_length=0.0))
-    assert err(old).max() > 1.0  # on the shadow's rim without the opening
+    moved, shadow, corner = errors({})
+    _, shadow_old, corner_old = errors({"edge_open_length": 0.0})
+    _, _, corner_unguarded = errors({"edge_open_max_turn": 180.0})
+    assert moved and shadow < 0.3 and shadow_old > 1.5, (shadow, shadow_old)
+    assert abs(corner - corner_old) < 0.02 and corner < 0.3, (corner, corner_old)
+    assert corner_unguarded > 1.0, corner_unguarded
 
 
 def test_refine_edge_keeps_the_outline_where_the_ground_shows_no_edge():

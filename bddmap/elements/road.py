@@ -358,38 +358,60 @@ def _best_path(score: np.ndarray, smoothness: float) -> np.ndarray:
 
 def _ray_offsets(q: np.ndarray, out_n: np.ndarray, line: np.ndarray, reach: float) -> np.ndarray:
     """How far (m, along ``out_n``) ``line`` lies off each point of ``q``: the nearest crossing of
-    its normal within ``reach``; NaN where the normal does not meet it."""
-    rays = shapely.linestrings(np.stack([q - reach * out_n, q + reach * out_n], axis=1))
+    its normal within ``reach``; NaN where the normal does not meet it.  The segments a normal may
+    cross come from a spatial index (a line of several km costs no more per station)."""
     o = np.full(len(q), np.nan)
-    for i, h in enumerate(shapely.intersection(rays, LineString(line))):
-        pts = shapely.get_coordinates(h)
-        if len(pts):
-            off = (pts - q[i]) @ out_n[i]
-            o[i] = off[np.argmin(np.abs(off))]
+    line = np.asarray(line, float)
+    if len(line) < 2 or len(q) == 0:
+        return o
+    a, b = line[:-1], line[1:]
+    p0 = q - reach * out_n
+    tree = shapely.STRtree(shapely.linestrings(np.stack([a, b], axis=1)))
+    ri, si = tree.query(shapely.linestrings(np.stack([p0, q + reach * out_n], axis=1)), predicate="intersects")
+    if len(ri) == 0:
+        return o
+    d, e = 2.0 * reach * out_n[ri], b[si] - a[si]  # ray p0 + t d, segment a + s e
+    den = d[:, 0] * e[:, 1] - d[:, 1] * e[:, 0]
+    w = a[si] - p0[ri]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (w[:, 0] * e[:, 1] - w[:, 1] * e[:, 0]) / den
+    ok = np.abs(den) > 1e-12  # a segment along the normal: its nearer end is crossed by the next one
+    off = np.where(ok, (t - 0.5) * 2.0 * reach, np.nan)
+    for r, v in zip(ri[ok], off[ok]):
+        if not abs(v) >= abs(o[r]):  # NaN: the first crossing
+            o[r] = v
     return o
 
 
 def _opened_reference(line: np.ndarray, q: np.ndarray, out_n: np.ndarray, length: float, max_turn: float,
                       min_bump: float, margin: float, step: float = 0.5, reach: float = 4.0) -> np.ndarray:
     """Offsets (m, along ``out_n``) that move the stations ``q`` (the outline ``line`` smoothed,
-    ``step`` apart) onto the outline without its outward bumps shorter than ``length``.
+    ``step`` apart) onto the outline without its short outward bumps.
 
     What is dark enough to pass for road (a shadow on the sidewalk or the grass, a parked car)
-    pushes the road's outline outward over a few metres, never inward; a smoothed copy keeps part
-    of every such bump and spreads it along the road.  So the outline is measured from a copy
-    smoothed over ``length`` (a bump hardly moves it) and those offsets, smoothed over 1 m, are
-    opened (a minimum, then a maximum, over ``length``: the bumps go, what runs on longer stays).
-    Where the outline stands out of the opened offsets by at least ``min_bump`` (and ``margin``
-    either side, where ``q`` bends towards the bump) the reference takes the opened offsets;
-    elsewhere ``q`` stays as it is (offset 0), and so it does within ``length`` of the ends, where
-    the long copy turns more than ``max_turn`` degrees over ``length`` (a corner, whose curb is a
-    bump of the same size) and where a normal meets neither line.  The offsets are smoothed again
-    (1 m) at the end."""
+    pushes the road's outline outward over a few metres; a smoothed copy keeps part of every such
+    bump and spreads it along the road.  So the outline is measured from a copy smoothed with a
+    Gaussian of sigma ``length`` (a bump hardly moves it); those offsets, smoothed over 1 m, are
+    opened (a minimum, then a maximum, over a window of ``length``: the bumps go, what runs on
+    longer stays).  A bump is a run of stations where the outline stands out of the opened
+    offsets by more than 5 cm, and it is cut where it stands out at least ``min_bump`` (after the
+    1 m smoothing: a bump 2 m high and 6 m long keeps about 0.4 m of its height); there, and
+    ``margin`` m either side (where ``q`` bends towards it), the reference takes the opened
+    offsets.  Elsewhere ``q`` stays as it is (offset 0), and so it does within ``length`` of the
+    ends, within ``length`` / 2 of where the long copy turns more than ``max_turn`` degrees over
+    ``length`` (a corner, whose curb is a bump of the same size), where the normal misses the
+    long copy (farther than ``reach``; so is a bump deeper than about ``reach``) and on lines too
+    short to have a stretch away from both ends.  The offsets are smoothed again (1 m) at the end.
+    Beside an inward notch deeper than about 2 m (something on the road that is not road-like) the
+    long copy bends in, the outline there stands out as a bump, and the reference follows the
+    notch's bottom a few metres farther than the 3 m copy did."""
     n = len(q)
+    w = max(1, int(round(length / step)) | 1)
+    if n <= 2 * w:
+        return np.zeros(n)
     base = smooth_polyline(line, length, step)
     b = _ray_offsets(q, out_n, base, reach)  # the long copy, seen from the stations
     rel = _ray_offsets(q, out_n, line, reach) - b  # the outline off the long copy
-    w = max(1, int(round(length / step)) | 1)
     ok = np.isfinite(rel)
     if ok.sum() < w:
         return np.zeros(n)
@@ -405,8 +427,6 @@ def _opened_reference(line: np.ndarray, q: np.ndarray, out_n: np.ndarray, length
     # each station's nearest point of the long copy tells whether it lies at a corner
     corner = maximum_filter1d(turning[cKDTree(base).query(q)[1]].astype(np.uint8), w, mode="nearest") > 0
     corner[:w] = corner[-w:] = True
-    # only the bumps at least min_bump high go (with the stretch the smoothed copy bends towards
-    # them, ``margin`` m either side); elsewhere q stays, as without the opening
     cut = np.zeros(n, bool)
     for a, e in _runs(rel - opened > 0.05):
         if (rel - opened)[a:e].max() >= min_bump:

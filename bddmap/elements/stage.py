@@ -107,7 +107,7 @@ class ElementsConfig:
     edge_ref_sigma: float = 3.0  # m: the outline smoothed by this before the search (bulges into shadows removed)
     edge_open_length: float = 8.0  # m: ... after its outward bumps shorter than this are cut off (0: not) ...
     edge_open_max_turn: float = 15.0  # deg: ... where it turns less than this over that length (not at a corner) ...
-    edge_open_min_bump: float = 0.5  # m: ... and they stand out at least this far
+    edge_open_min_bump: float = 0.5  # m: ... and stand out this far (cut with 2 x edge_ref_sigma either side)
     edge_smoothness: float = 8.0  # grey levels per 0.05 m the edge moves between stations 0.5 m apart
     edge_min_step: float = 8.0  # grey levels: a weaker step takes its neighbours' offset
     # ---- crossings
