@@ -108,15 +108,21 @@ def test_a_newer_vectorizer_redoes_the_elements_of_an_older_one(truth_clip, monk
 
 def test_own_decode_gives_what_the_pixel_map_pass_shares(truth_clip, tmp_path):
     """A resumed batch may run the elements stage alone (its pixel map already done): it then
-    decodes the frames itself, and must find exactly what the shared pixel-map pass found."""
+    decodes the frames itself and reads the map's edge from ``pixelmap_source.png``, and must find
+    exactly what the shared pixel-map pass found (its frames and the raster it wrote)."""
     import shutil
 
     from bddmap.core.clipdir import ClipDir
+    from bddmap.pixelmap.stage import shown_from_written, shown_mask
 
     _, clip, _ = truth_clip
     copy = ClipDir(shutil.copytree(clip.root, tmp_path / clip.root.name))
     ev = elements.SharedEvidence()
     pixelmap.run_stage(copy, force=True, frame_consumer=ev)
+    blocks, grid = ev.written_blocks
+    assert grid == copy.load_pixelmap(require_image=False).grid
+    (m1, g1), (m2, g2) = shown_from_written(blocks, grid), shown_mask(copy, grid)
+    assert g1 == g2 and np.array_equal(m1, m2) and 0 < m1.mean() < 1
     shared = elements.run_stage(copy, force=True, evidence=ev)
     own = elements.run_stage(copy, force=True)
     assert shared.report["decode"] == "shared with the pixel-map pass" and own.report["decode"] == "own"

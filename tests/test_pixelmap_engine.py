@@ -166,3 +166,33 @@ def test_owned_pixels_are_exactly_the_source_map():
     # the newest frame owns its whole footprint
     _, valid, _, _ = _footprint_in_grid(poses[-1], fp, m.grid_from_world())
     assert len(owned[len(poses) - 1]) == int(valid.sum())
+
+
+def test_written_blocks_from_the_strips_as_written_are_those_of_the_file(tmp_path):
+    """The blocks of 4 x 4 pixels a frame wrote, gathered from the source raster's strips as the
+    mosaic is written (tiles of 16: strips of 1-16 rows, a width that is no multiple of 4), are
+    those of the whole file, and a block with one written pixel counts."""
+    from bddmap.pixelmap.stage import WrittenBlocks
+
+    rng = np.random.default_rng(3)
+    m = TiledMosaic(0.1, tile=16)
+    for i in range(12):  # patches here and there, some one pixel wide
+        h, w = int(rng.integers(1, 12)), int(rng.integers(1, 12))
+        m.write(np.zeros((h, w, 3), np.uint8), rng.random((h, w)) < 0.7, int(rng.integers(-30, 30)),
+                int(rng.integers(-30, 30)), i)
+    r0, r1, c0, c1 = m.extent
+    row = r0 + (-(-(r1 - r0 + 1) // 4) + 2) * 4 + 1  # one pixel alone, 2 blocks below: 2 rows in its block
+    m.write(np.zeros((1, 1, 3), np.uint8), np.ones((1, 1), bool), row, c1 + 6 - (c1 - c0) % 4, 99)
+    strips = WrittenBlocks(m.grid().width)
+    write_mosaic(m, tmp_path / "pixelmap.png", tmp_path / "pixelmap_source.png", on_source=strips.add)
+    src = cv2.imread(str(tmp_path / "pixelmap_source.png"), cv2.IMREAD_UNCHANGED)
+    assert src.shape[1] % 4 and len(src) % 4  # both padded
+    H, W = -(-src.shape[0] // 4) * 4, -(-src.shape[1] // 4) * 4
+    padded = np.full((H, W), SOURCE_NONE, np.uint16)
+    padded[: src.shape[0], : src.shape[1]] = src
+    want = (padded != SOURCE_NONE).reshape(H // 4, 4, W // 4, 4).any(axis=(1, 3)).astype(np.uint8)
+    whole = WrittenBlocks(src.shape[1])
+    whole.add(src)
+    assert np.array_equal(strips.result(), want) and np.array_equal(whole.result(), want)
+    r, c = np.argwhere(src == 99)[0]
+    assert want[r // 4, c // 4] == 1 and want.sum() < want.size

@@ -45,7 +45,7 @@ from ..core.stage import ClipStage, StageResult, run_clip_stage
 from ..core.video import VideoReader, threads_per_clip
 from ..pixelmap.ipm import PixelmapConfig, ipm_footprint
 from ..pixelmap.prefetch import Prefetch
-from ..pixelmap.stage import SHOWN_INSET_M, hood_rows_for_clip, map_poses, shown_mask
+from ..pixelmap.stage import SHOWN_INSET_M, hood_rows_for_clip, map_poses, shown_from_written, shown_mask
 from .detect import EvidenceGrid, detect_frame
 from .polyline import extend_to_unseen, fill_polys, sample_mask
 from .vector import vectorize
@@ -250,6 +250,13 @@ class SharedEvidence:
         self._thread = None
         self._outcome: list = []
         self._aborted = False
+        self.written_blocks = None  # (blocks, grid) of the pixel map the pass wrote (``written``)
+
+    def written(self, blocks: np.ndarray, grid) -> None:
+        """The written blocks of the pixel map's source raster and its grid, from the pixel-map stage
+        (``pixelmap.stage.WrittenBlocks``): the map's edge for ``extend_to_map`` without reading
+        ``pixelmap_source.png`` back."""
+        self.written_blocks = (blocks, grid)
 
     def start(self, poses: np.ndarray, K, cam_from_ego, hood_rows: int, frame_count: int) -> None:
         """Learn the pass's poses, camera and hood; start the detection thread."""
@@ -257,6 +264,7 @@ class SharedEvidence:
         self.evidence = EvidencePass(np.asarray(poses), K, cam_from_ego, hood_rows, self.config, used)
         self._outcome = []
         self._aborted = False
+        self.written_blocks = None
         if threads_per_clip() == 1:  # inline: detect in __call__, vectorize in result()
             self._thread = None
             return
@@ -388,7 +396,12 @@ def run_stage(clip, config: ElementsConfig = ElementsConfig(), force: bool = Fal
         res = _extract_for_clip(clip, manifest, video, traj, config, quiet, evidence, run)
         els = res.elements
         if config.extend_to_map and clip.exists("pixelmap_meta") and clip.exists("pixelmap_source"):
-            els, run["stats"]["ends_extended_to_map"] = extend_to_map(els, clip, config)
+            shown = None
+            if evidence is not None and evidence.written_blocks is not None:
+                blocks, grid = evidence.written_blocks
+                if grid == clip.load_pixelmap(require_image=False).grid:  # the map on disk is the one the pass wrote
+                    shown = shown_from_written(blocks, grid, SHOWN_INSET_M)
+            els, run["stats"]["ends_extended_to_map"] = extend_to_map(els, clip, config, shown)
         return Annotation(clip_id=manifest["clip_id"], geo_origin=traj.origin, elements=els, source="elements")
 
     def save(ann: Annotation, record: dict) -> Annotation:
@@ -405,7 +418,7 @@ def run_stage(clip, config: ElementsConfig = ElementsConfig(), force: bool = Fal
                           load=clip.load_elements, report=report, force=force, clear_rejection=False)
 
 
-def extend_to_map(elements, clip, cfg: ElementsConfig) -> tuple[tuple[Element, ...], int]:
+def extend_to_map(elements, clip, cfg: ElementsConfig, shown=None) -> tuple[tuple[Element, ...], int]:
     """Every divider's and boundary's ends cut back (:func:`_cut_to`) or carried on to the edge of what the clip's pixel map
     shows (``pixelmap_source.png``'s written pixels, ``pixelmap.stage.SHOWN_INSET_M`` in from their
     edge, as the reviewer's ruler takes it), as far as the vectorizer carries them to the edge
@@ -414,8 +427,11 @@ def extend_to_map(elements, clip, cfg: ElementsConfig) -> tuple[tuple[Element, .
     vectorizer's (``PixelmapConfig.max_range`` 22 m and a 3 degree horizon margin against 20 m
     and 4 degrees; far views are blurred, so the vectorizer does not use them), so a line
     crossing the last frame's view would otherwise stop 1.5-3 m short of where the map still
-    shows it.  Returns (elements, how many ends moved)."""
-    shown, grid = shown_mask(clip, clip.load_pixelmap(require_image=False).grid, SHOWN_INSET_M)
+    shows it.  ``shown``: that area as (mask, grid) when known (the pixel-map pass gives it:
+    :func:`bddmap.pixelmap.stage.shown_from_written`), else read from the clip folder.  Returns
+    (elements, how many ends moved)."""
+    shown, grid = shown if shown is not None else shown_mask(clip, clip.load_pixelmap(require_image=False).grid,
+                                                            SHOWN_INSET_M)
     crossings = [e.geometry for e in elements if e.cls == "ped_crossing"]
     blocked = fill_polys(shown.shape, grid, [c.buffer(0.5) for c in crossings]).astype(np.uint8) if crossings else None
     out, n = [], 0

@@ -202,8 +202,9 @@ class TiledMosaic:
         return len(self.tiles) * self.tile * self.tile * 5
 
 
-def write_mosaic(mosaic: TiledMosaic, png_path, source_path) -> PixelmapGrid:
-    """Stream the mosaic to ``pixelmap.png`` (BGR) and ``pixelmap_source.png`` (uint16), atomically."""
+def write_mosaic(mosaic: TiledMosaic, png_path, source_path, on_source=None) -> PixelmapGrid:
+    """Stream the mosaic to ``pixelmap.png`` (BGR) and ``pixelmap_source.png`` (uint16), atomically;
+    ``on_source(strip)`` sees each strip of the source raster as it is written, top to bottom."""
 
     grid = mosaic.grid()
     with atomic_path(png_path) as tmp_img, atomic_path(source_path) as tmp_src:
@@ -214,6 +215,8 @@ def write_mosaic(mosaic: TiledMosaic, png_path, source_path) -> PixelmapGrid:
             for bgr, src in mosaic.strips():
                 wi.write(bgr)
                 ws.write(src)
+                if on_source is not None:
+                    on_source(src)
             wi.close()
             ws.close()
     return grid

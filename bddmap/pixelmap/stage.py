@@ -101,30 +101,72 @@ def read_source(clip, grid) -> np.ndarray:
     return src
 
 
-def shown_mask(clip, grid, inset: float = SHOWN_INSET_M, step: int = 4):
-    """What the pixel map on ``grid`` shows: (uint8 mask, its ``PixelmapGrid``), on blocks of
-    ``step`` x ``step`` pixels (0.2 m at the default 0.05 m): a block is shown when a frame wrote one
-    of its pixels (``pixelmap_source.png``; as ``elements.evaluate.seen_area`` takes it) and it lies
-    ``inset`` m in from the unwritten ones, the ground beyond the image's border included (the
-    image is cropped to the written pixels)."""
-    src = read_source(clip, grid)
-    none = int(clip.load_json("pixelmap_meta").get("source_none", SOURCE_NONE))
-    h, w = src.shape
-    H, W = -(-h // step) * step, -(-w // step) * step
-    if (H, W) != (h, w):
-        src = cv2.copyMakeBorder(src, 0, H - h, 0, W - w, cv2.BORDER_CONSTANT, value=none)
-    # any pixel of a block written: its smallest index is not "none" (none is the largest value);
-    # the block minimum by a min filter anchored at the block's first pixel (fast, unlike a reshape)
-    block_min = cv2.erode(src, np.ones((step, step), np.uint8), anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
-    seen = (block_min[::step, ::step] < none).astype(np.uint8)
+class WrittenBlocks:
+    """Which blocks of ``step`` x ``step`` pixels of a source raster (``pixelmap_source.png``, the
+    frame that wrote each pixel; ``none`` where none did) a frame wrote, from its rows given strip
+    by strip, top to bottom (as the pixel map is written, or the whole image at once).  Blocks start
+    at the raster's first row and column; the last ones are padded with unwritten pixels."""
+
+    def __init__(self, width: int, none: int = SOURCE_NONE, step: int = 4):
+        self.width, self.none, self.step = int(width), int(none), int(step)
+        self._carry: np.ndarray | None = None
+        self._rows: list[np.ndarray] = []
+        self._kernel = np.ones((self.step, self.step), np.uint8)
+
+    def add(self, src: np.ndarray) -> None:
+        """The next rows (h, width) of the raster (uint16)."""
+        if self._carry is not None:
+            src = np.concatenate([self._carry, src])
+            self._carry = None
+        n = len(src) // self.step * self.step
+        if n < len(src):
+            self._carry = src[n:].copy()
+        if n:
+            self._rows.append(self._blocks(src[:n]))
+
+    def result(self) -> np.ndarray:
+        """(ceil(h / step), ceil(width / step)) uint8: 1 where a frame wrote a pixel of the block."""
+        if self._carry is not None:
+            c = self._carry
+            self._carry = None
+            pad = np.full((self.step - len(c), self.width), self.none, np.uint16)
+            self._rows.append(self._blocks(np.concatenate([c, pad])))
+        return np.concatenate(self._rows) if self._rows else np.zeros((0, -(-self.width // self.step)), np.uint8)
+
+    def _blocks(self, src: np.ndarray) -> np.ndarray:
+        step, w = self.step, self.width
+        W = -(-w // step) * step
+        if W != w:
+            src = cv2.copyMakeBorder(src, 0, 0, 0, W - w, cv2.BORDER_CONSTANT, value=self.none)
+        # any pixel of a block written: its smallest index is not "none" (none is the largest value);
+        # the block minimum by a min filter anchored at the block's first pixel (fast, unlike a reshape)
+        block_min = cv2.erode(src, self._kernel, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+        return (block_min[::step, ::step] < self.none).astype(np.uint8)
+
+
+def shown_from_written(seen: np.ndarray, grid, inset: float = SHOWN_INSET_M, step: int = 4):
+    """:func:`shown_mask` from the written blocks (:class:`WrittenBlocks`) of the pixel map on ``grid``."""
     half = grid.resolution * (step - 1) / 2.0
     coarse = PixelmapGrid(x0=grid.x0 + half, y0=grid.y0 - half, resolution=grid.resolution * step,
-                          width=W // step, height=H // step)
+                          width=seen.shape[1], height=seen.shape[0])
     r = int(round(inset / coarse.resolution))
     if r > 0:
         seen = cv2.erode(seen, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)),
                          borderType=cv2.BORDER_CONSTANT, borderValue=0)
     return seen, coarse
+
+
+def shown_mask(clip, grid, inset: float = SHOWN_INSET_M, step: int = 4):
+    """What the pixel map on ``grid`` shows: (uint8 mask, its ``PixelmapGrid``), on blocks of
+    ``step`` x ``step`` pixels (0.2 m at the default 0.05 m): a block is shown when a frame wrote one
+    of its pixels (``pixelmap_source.png``; as ``elements.evaluate.seen_area`` takes it) and it lies
+    ``inset`` m in from the unwritten ones, the ground beyond the image's border included (the
+    image is cropped to the written pixels).  The pixel-map pass gives the same from the raster it
+    writes (:class:`WrittenBlocks`, :func:`shown_from_written`) without reading the file back."""
+    src = read_source(clip, grid)
+    blocks = WrittenBlocks(src.shape[1], int(clip.load_json("pixelmap_meta").get("source_none", SOURCE_NONE)), step)
+    blocks.add(src)
+    return shown_from_written(blocks.result(), grid, inset, step)
 
 
 def map_poses(clip, poses: np.ndarray | None = None, meta: dict | None = None) -> tuple[np.ndarray, str]:
@@ -181,7 +223,7 @@ def run_stage(clip, config: PixelmapConfig = PixelmapConfig(), force: bool = Fal
         return built[0]
 
     def save(b: _Built, record: dict) -> dict:
-        return _save(clip, manifest, config, b, record)
+        return _save(clip, manifest, config, b, record, frame_consumer)
 
     def report(meta: dict, seconds: float) -> dict:
         b = built[0]
@@ -246,9 +288,14 @@ def _build(clip, manifest: dict, video, config: PixelmapConfig, quiet: bool, fra
     return _Built(mosaic, int(hood), traj, refined)
 
 
-def _save(clip, manifest: dict, config: PixelmapConfig, b: _Built, record: dict) -> dict:
-    """Write both PNGs, then ``pixelmap.json`` with their fingerprints in its record."""
-    grid = write_mosaic(b.mosaic, clip.path("pixelmap"), clip.path("pixelmap_source"))
+def _save(clip, manifest: dict, config: PixelmapConfig, b: _Built, record: dict, consumer=None) -> dict:
+    """Write both PNGs, then ``pixelmap.json`` with their fingerprints in its record; a frame
+    consumer with ``written(blocks, grid)`` is given the written blocks of the source raster
+    (:class:`WrittenBlocks`: what the map shows, without reading the file back)."""
+    g = b.mosaic.grid()
+    blocks = WrittenBlocks(g.width) if consumer is not None and hasattr(consumer, "written") else None
+    grid = write_mosaic(b.mosaic, clip.path("pixelmap"), clip.path("pixelmap_source"),
+                        on_source=None if blocks is None else blocks.add)
     meta = {
         "format": "bddmap.pixelmap",
         "version": 1,
@@ -270,4 +317,6 @@ def _save(clip, manifest: dict, config: PixelmapConfig, b: _Built, record: dict)
         meta["refined_poses"] = b.refined.to_json()
     record["outputs"] = {k: file_fingerprint(clip.path(k)) for k in ("pixelmap", "pixelmap_source")}
     clip.save_json("pixelmap_meta", meta, record, schema="pixelmap")
+    if blocks is not None:
+        consumer.written(blocks.result(), grid)
     return {**meta, "produced_by": record}
