@@ -311,13 +311,13 @@ def join_boundaries(runs: list[np.ndarray], cfg) -> list[np.ndarray]:
     if len(runs) < 2:
         return runs
     lcfg = replace(cfg, link_gap=cfg.boundary_gap, link_lateral=0.5, link_angle_deg=20.0)
+    def light(r):
+        return smooth_polyline(r, 0.5, 0.5) if len(r) > 2 else r
+
     # the linker needs clean end directions: a lightly smoothed copy of each run, and one
     # without its ends' last metre
-    sm = [smooth_polyline(r, 0.5, 0.5) if len(r) > 2 else r for r in runs]
-    also = None
-    if cfg.boundary_end_trim > 0:
-        trimmed = [_trimmed(r, cfg.boundary_end_trim) for r in runs]
-        also = ([smooth_polyline(r, 0.5, 0.5) if len(r) > 2 else r for r in trimmed], 3.0)
+    sm = [light(r) for r in runs]
+    also = ([light(_trimmed(r, cfg.boundary_end_trim)) for r in runs], 3.0) if cfg.boundary_end_trim > 0 else None
     out = []
     for ch in link_pieces(sm, lcfg, also=also):
         if len(ch) == 1:
@@ -328,7 +328,7 @@ def join_boundaries(runs: list[np.ndarray], cfg) -> list[np.ndarray]:
             r = runs[p][::-1] if rev else runs[p]
             # the linked ends without their turn
             r = _trimmed(r, cfg.boundary_end_trim, start=k > 0, end=k < len(ch) - 1)
-            parts.append(smooth_polyline(r, 0.5, 0.5) if len(r) > 2 else r)
+            parts.append(light(r))
         out.append(np.vstack(parts))
     return out
 
@@ -427,9 +427,10 @@ def _opened_reference(line: np.ndarray, q: np.ndarray, out_n: np.ndarray, length
     # each station's nearest point of the long copy tells whether it lies at a corner
     corner = maximum_filter1d(turning[cKDTree(base).query(q)[1]].astype(np.uint8), w, mode="nearest") > 0
     corner[:w] = corner[-w:] = True
+    excess = rel - opened  # how far the outline stands out of the opened offsets
     cut = np.zeros(n, bool)
-    for a, e in _runs(rel - opened > 0.05):
-        if (rel - opened)[a:e].max() >= min_bump:
+    for a, e in _runs(excess > 0.05):
+        if excess[a:e].max() >= min_bump:
             cut[a:e] = True
     cut = maximum_filter1d(cut.astype(np.uint8), 2 * int(round(margin / step)) + 1, mode="nearest") > 0
     cut &= ~corner & np.isfinite(b)

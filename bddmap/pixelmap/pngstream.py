@@ -81,7 +81,7 @@ class PngStreamWriter:
             view = body.reshape(n, self.width, 3)
             if n:
                 out = cv2.cvtColor(np.ascontiguousarray(strip), cv2.COLOR_BGR2RGB, dst=view)
-                if not np.shares_memory(out, view):  # never seen, but a copy is what it would take
+                if not np.may_share_memory(out, view):  # never seen, but a copy is what it would take
                     view[:] = out
         elif self.dtype == np.uint16:  # PNG is big-endian
             body.view(">u2")[:] = strip

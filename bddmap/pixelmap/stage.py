@@ -292,8 +292,7 @@ def _save(clip, manifest: dict, config: PixelmapConfig, b: _Built, record: dict,
     """Write both PNGs, then ``pixelmap.json`` with their fingerprints in its record; a frame
     consumer with ``written(blocks, grid)`` is given the written blocks of the source raster
     (:class:`WrittenBlocks`: what the map shows, without reading the file back)."""
-    g = b.mosaic.grid()
-    blocks = WrittenBlocks(g.width) if consumer is not None and hasattr(consumer, "written") else None
+    blocks = WrittenBlocks(b.mosaic.grid().width) if consumer is not None and hasattr(consumer, "written") else None
     grid = write_mosaic(b.mosaic, clip.path("pixelmap"), clip.path("pixelmap_source"),
                         on_source=None if blocks is None else blocks.add)
     meta = {
